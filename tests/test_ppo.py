@@ -1,0 +1,529 @@
+"""Tests of yahmp_ppo.py (CPU, Warp device "cpu", a few worlds). One environment per module pays the Warp
+compile once (~25 s the first time, cached in ~/.cache/warp afterwards)."""
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+import yahmp_ppo as Y
+
+N_ENVS = 4
+
+
+# ------------------------------------------------------------------------------------------------------
+# clips written by the test itself (SPEC format, FK of the model), so the tests need no library on disk
+# ------------------------------------------------------------------------------------------------------
+def write_clip(path: Path, qpos: np.ndarray, fps: float = 50.0):
+    """SPEC clip from a (T, 36) qpos trajectory at 50 Hz: FK + finite-difference velocities."""
+    m = mujoco.MjModel.from_xml_path(str(Y.SCENE_XML))
+    d = mujoco.MjData(m)
+    T = qpos.shape[0]
+    bp, bq = np.zeros((T, 30, 3)), np.zeros((T, 30, 4))
+    for k in range(T):
+        d.qpos[:] = qpos[k]
+        mujoco.mj_kinematics(m, d)
+        bp[k], bq[k] = d.xpos[1:], d.xquat[1:]
+    dt = 1.0 / fps
+    bw = np.zeros((T, 30, 3))
+    for k in range(T - 1):
+        for b in range(30):
+            dq = np.zeros(3)
+            mujoco.mju_subQuat(dq, bq[k + 1, b], bq[k, b])  # body-frame rotation vector
+            R = np.zeros(9)
+            mujoco.mju_quat2Mat(R, bq[k, b])
+            bw[k, b] = R.reshape(3, 3) @ dq / dt
+    bw[-1] = bw[-2]
+    np.savez(path, fps=np.float32(fps), joint_names=np.array(Y.JOINT_NAMES),
+             body_names=np.array([m.body(i).name for i in range(1, m.nbody)]),
+             joint_pos=qpos[:, 7:].astype(np.float32), joint_vel=np.gradient(qpos[:, 7:], dt, axis=0).astype(np.float32),
+             body_pos_w=bp.astype(np.float32), body_quat_w=bq.astype(np.float32),
+             body_lin_vel_w=np.gradient(bp, dt, axis=0).astype(np.float32), body_ang_vel_w=bw.astype(np.float32),
+             source=np.array("test"))
+
+
+def standing_qpos(T: int) -> np.ndarray:
+    m = mujoco.MjModel.from_xml_path(str(Y.SCENE_XML))
+    d = mujoco.MjData(m)
+    d.qpos[3], d.qpos[2], d.qpos[7:] = 1.0, 1.0, Y.DEFAULT_JOINT_POS
+    mujoco.mj_kinematics(m, d)
+    feet = [g for g in range(m.ngeom) if "foot" in (m.geom(g).name or "")]
+    zmin = min(d.geom_xpos[g][2] - m.geom_size[g][0] for g in feet)
+    q = d.qpos.copy()
+    q[2] = 1.0 - zmin
+    return np.tile(q, (T, 1))
+
+
+@pytest.fixture(scope="session")
+def clip_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("clips")
+    write_clip(out / "a_stand.npz", standing_qpos(120))
+    wave = standing_qpos(150)
+    t = np.arange(150) / 50.0
+    wave[:, 7 + Y.JOINT_NAMES.index("left_shoulder_pitch_joint")] += 0.5 * np.sin(2 * np.pi * 0.5 * t)
+    wave[:, 7 + Y.JOINT_NAMES.index("waist_yaw_joint")] += 0.3 * np.sin(2 * np.pi * 0.3 * t)
+    wave[:, 0] += 0.2 * t  # slow walk-like drift of the pelvis
+    write_clip(out / "b_wave.npz", wave)
+    write_clip(out / "c_stand_short.npz", standing_qpos(60))
+    return out
+
+
+@pytest.fixture(scope="module")
+def env(clip_dir):
+    args = Y.Args(num_envs=N_ENVS, device="cpu", motions=str(clip_dir), domain_rand=False, hand_force=True)
+    return Y.TrackingEnv(args)
+
+
+def on_reference(env, clip=0, frame=10):
+    env.reset()
+    env.clip[:] = clip
+    env.frame[:] = frame
+    env.last_action.zero_()
+    env.foot_force.zero_()
+    env.set_state_to_reference()
+
+
+# ------------------------------------------------------------------------------------------------------
+# observation layout
+# ------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("ref_vel", [True, False])
+@pytest.mark.parametrize("history", [0, 4, 5, 10, 20])
+def test_obs_layout_all_flags(ref_vel, history):
+    lay = Y.obs_layout(ref_vel, history)
+    c = 64 if ref_vel else 35
+    b = c + 93
+    assert lay["command_dim"] == c and lay["block_dim"] == b
+    assert lay["obs_dim"] == b * (1 + history)
+    assert lay["critic_dim"] == b * (1 + history) + 132
+    names = ["command", "base_ang_vel", "projected_gravity", "joint_pos", "joint_vel", "actions"]
+    names += ["history"] if history else []
+    assert list(lay["obs_layout"]) == names
+    lo = 0
+    for name, size in zip(names, [c, 3, 3, 29, 29, 29, history * b]):
+        assert lay["obs_layout"][name] == [lo, lo + size]
+        lo += size
+    # the networks accept this layout
+    actor = Y.Actor(b, history)
+    assert actor(torch.zeros(2, lay["obs_dim"])).shape == (2, 29)
+    assert Y.Critic(b, history)(torch.zeros(2, lay["critic_dim"])).shape == (2,)
+
+
+def test_nominal_layout_matches_spec_and_released_policy(shared_dir):
+    lay = Y.obs_layout(True, 10)["obs_layout"]
+    assert lay == {"command": [0, 64], "base_ang_vel": [64, 67], "projected_gravity": [67, 70],
+                   "joint_pos": [70, 99], "joint_vel": [99, 128], "actions": [128, 157], "history": [157, 1727]}
+    onnx = pytest.importorskip("onnx")
+    meta = {p.key: p.value for p in onnx.load(str(shared_dir / "policies" / "g1_yahmp.onnx")).metadata_props}
+    import json
+    released = {t["name"]: t["slice"] for t in json.loads(meta["observation_terms_layout"])}
+    assert released == lay
+    assert meta["joint_names"].split(",") == Y.JOINT_NAMES
+    assert meta["body_names"].split(",") == Y.TRACKED_BODIES
+    np.testing.assert_allclose([float(x) for x in meta["default_joint_pos"].split(",")], Y.DEFAULT_JOINT_POS, atol=1e-6)
+    prof = Y.actuation_profile("mechanics")
+    np.testing.assert_allclose([float(x) for x in meta["joint_stiffness"].split(",")], prof["kp"], rtol=1e-3)
+    np.testing.assert_allclose([float(x) for x in meta["joint_damping"].split(",")], prof["kd"], rtol=1e-3)
+    np.testing.assert_allclose([float(x) for x in meta["action_scale"].split(",")], prof["action_scale"], rtol=1e-3)
+
+
+def test_history_validation():
+    with pytest.raises(SystemExit):
+        Y.validate(Y.Args(history=3, num_envs=4))
+
+
+def test_env_observation_shapes(env):
+    env.reset()
+    block, obs, critic = env.observations()
+    assert block.shape == (N_ENVS, 157) and obs.shape == (N_ENVS, 1727) and critic.shape == (N_ENVS, 1859)
+    assert env.privileged().shape == (N_ENVS, 132)
+    # history filled with the current (noise-free) block at reset, oldest first
+    hist = obs[:, 157:].view(N_ENVS, 10, 157)
+    torch.testing.assert_close(hist, block[:, None].expand(-1, 10, -1))
+    # after one step the newest history entry is the block the policy acted on
+    obs2 = env.step(torch.zeros(N_ENVS, 29))[0]
+    torch.testing.assert_close(obs2[:, 157 + 9 * 157:], block)
+    assert torch.isfinite(obs2).all()
+
+
+# ------------------------------------------------------------------------------------------------------
+# command block, rewards, terminations, actions
+# ------------------------------------------------------------------------------------------------------
+def test_command_block_hand_built(env):
+    n = N_ENVS
+    roll, pitch, yaw = 0.1, -0.2, math.pi / 2
+    quat = Y.quat_from_euler(torch.tensor(roll), torch.tensor(pitch), torch.tensor(yaw))
+    ref = {"q": torch.arange(29.0).expand(n, 29), "qd": -torch.arange(29.0).expand(n, 29),
+           "pos": torch.zeros(n, 14, 3), "quat": torch.zeros(n, 14, 4), "lin_vel": torch.zeros(n, 14, 3),
+           "ang_vel": torch.zeros(n, 14, 3)}
+    ref["pos"][:, 0] = torch.tensor([1.0, 2.0, 0.7])
+    ref["quat"][:, 0] = quat
+    ref["lin_vel"][:, 0] = torch.tensor([1.0, 0.0, 0.0])
+    ref["ang_vel"][:, 0] = torch.tensor([0.0, 0.0, 2.0])
+    c = env.motion_command(ref)[0]
+    assert c.shape == (64,)
+    torch.testing.assert_close(c[:29], torch.arange(29.0))
+    torch.testing.assert_close(c[29:58], -torch.arange(29.0))
+    R = Y.quat_to_mat(quat)
+    torch.testing.assert_close(c[58:60], (R.T @ torch.tensor([1.0, 0, 0]))[:2])
+    torch.testing.assert_close(c[60], (R.T @ torch.tensor([0, 0, 2.0]))[2])
+    torch.testing.assert_close(c[61], torch.tensor(0.7))
+    torch.testing.assert_close(c[62:64], torch.tensor([roll, pitch]), atol=1e-6, rtol=0)
+    # yaw of 90 degrees (roll/pitch small): world x-velocity appears along -y of the reference frame
+    assert c[59] < -0.9
+    env.args.ref_vel = False
+    try:
+        c35 = env.motion_command(ref)[0]
+    finally:
+        env.args.ref_vel = True
+    assert c35.shape == (35,)
+    torch.testing.assert_close(c35[29:], c[58:])
+
+
+def test_robot_on_reference_gets_maximal_tracking_reward(env):
+    on_reference(env, clip=0)  # standing clip: every reference velocity is zero
+    terms = env.reward_terms(torch.zeros(N_ENVS, 29))
+    for k in Y.TRACKING_TERMS:
+        torch.testing.assert_close(terms[k], torch.ones(N_ENVS), atol=1e-5, rtol=0)
+    for k in ["excess_foot_force", "foot_slip", "action_rate", "joint_limits"]:
+        torch.testing.assert_close(terms[k], torch.zeros(N_ENVS), atol=1e-6, rtol=0)
+    errs = env.tracking_errors()
+    assert errs.abs().max() < 1e-4
+    # a moving clip: positions exact, velocities of the FK match the finite differences closely
+    on_reference(env, clip=1, frame=40)
+    terms = env.reward_terms(torch.zeros(N_ENVS, 29))
+    for k in ["base_pos_tracking", "base_ori_tracking", "body_pos_tracking", "body_ori_tracking", "joint_pos_tracking",
+              "joint_vel_tracking"]:
+        torch.testing.assert_close(terms[k], torch.ones(N_ENVS), atol=1e-5, rtol=0)
+    assert (terms["body_lin_vel_tracking"] > 0.99).all() and (terms["body_ang_vel_tracking"] > 0.99).all()
+
+
+def test_reward_terms_hand_computed(env):
+    on_reference(env, clip=0)
+    dz = 0.1
+    env.qpos[:, 2] += dz  # the whole robot 10 cm above its reference
+    env.qpos[:, 7 + 3] += 0.2  # left knee off by 0.2 rad
+    env.kinematics()
+    terms = env.reward_terms(torch.zeros(N_ENVS, 29))
+    torch.testing.assert_close(terms["base_pos_tracking"], torch.full((N_ENVS,), math.exp(-dz**2 / 0.3**2)))
+    torch.testing.assert_close(terms["joint_pos_tracking"], torch.full((N_ENVS,), math.exp(-(0.2**2 / 29) / 0.3**2)))
+    # body positions: the reference is placed at the reference height, so the bodies are dz too high, except
+    # the left ankle-roll link which the knee moved: check against a direct computation
+    ref = env.reference()
+    rs = env.robot_state()
+    mv = env.reference_moved_to_robot(ref, rs["pelvis_pos"], rs["pelvis_quat"])
+    e = ((rs["body_pos"] - mv["pos"]) ** 2).sum(-1).mean(-1)
+    torch.testing.assert_close(terms["body_pos_tracking"], torch.exp(-e / 0.09))
+    torch.testing.assert_close((rs["body_pos"] - mv["pos"])[:, Y.TRACKED_BODIES.index("torso_link")],
+                               torch.tensor([0.0, 0.0, dz]).expand(N_ENVS, 3), atol=1e-5, rtol=0)
+    # the penalties on hand-made inputs
+    fz = torch.tensor([[350.0, 100.0], [4.0, 301.0]])
+    torch.testing.assert_close(Y.excess_foot_force(fz), torch.tensor([50.0, 1.0]))
+    v = torch.tensor([[[0.09, 0.0], [0.0, 0.16]], [[1.0, 0.0], [0.0, 0.25]]])
+    torch.testing.assert_close(Y.foot_slip(fz, v), torch.tensor([0.3 + 0.4, 0.5]), atol=1e-5, rtol=0)
+    a, a0 = torch.tensor([[1.0, 2.0]]), torch.tensor([[0.0, 4.0]])
+    torch.testing.assert_close(Y.action_rate(a, a0), torch.tensor([5.0]))
+    lo, hi = torch.tensor([-0.9, -0.9]), torch.tensor([0.9, 0.9])
+    torch.testing.assert_close(Y.joint_limits(torch.tensor([[1.0, -1.2]]), lo, hi), torch.tensor([0.1 + 0.3]))
+    q1, q2 = Y.quat_from_euler(torch.tensor(0.0), torch.tensor(0.0), torch.tensor(0.3)), torch.tensor([1.0, 0, 0, 0])
+    torch.testing.assert_close(Y.base_ori_tracking(q1[None], q2[None]), torch.tensor([math.exp(-0.09 / 0.16)]))
+    # weights and the control dt: the maximal per-step reward is dt x sum of tracking weights
+    assert abs(sum(Y.REWARD_WEIGHTS[k] for k in Y.TRACKING_TERMS) - 6.5) < 1e-9
+
+
+def test_terminations_trigger_at_thresholds(env):
+    for dz, expect in [(0.24, False), (0.26, True)]:
+        on_reference(env, clip=0)
+        env.qpos[:, 2] += dz
+        env.kinematics()
+        t = env.terminations()
+        assert bool(t["fail_pelvis_height"].all()) == expect
+        assert bool(t["fail_ee_height"].all()) == expect  # feet and wrists move with the pelvis
+        assert not t["fail_gravity"].any()
+    for angle, expect in [(math.acos(0.2) - 0.05, False), (math.acos(0.2) + 0.05, True)]:  # 1 - cos = 0.8
+        on_reference(env, clip=0)
+        env.qpos[:, 3:7] = Y.quat_from_euler(torch.tensor(angle), torch.tensor(0.0), torch.tensor(0.0))
+        env.kinematics()
+        assert bool(env.terminations()["fail_gravity"].all()) == expect
+    # an ankle lifted alone: only the end-effector condition
+    on_reference(env, clip=0)
+    env.qpos[:, 7 + Y.JOINT_NAMES.index("left_hip_pitch_joint")] = -1.6
+    env.qpos[:, 7 + Y.JOINT_NAMES.index("left_knee_joint")] = 0.0
+    env.kinematics()
+    t = env.terminations()
+    assert t["fail_ee_height"].all() and not t["fail_pelvis_height"].any()
+
+
+def test_residual_vs_nonresidual_targets(env):
+    on_reference(env, clip=1, frame=20)
+    a = torch.randn(N_ENVS, 29)
+    alpha = torch.tensor(Y.actuation_profile("mechanics")["action_scale"], dtype=torch.float32)
+    torch.testing.assert_close(env.joint_targets(a), env.reference()["q"] + alpha * a)
+    env.args.residual = False
+    try:
+        torch.testing.assert_close(env.joint_targets(a), torch.tensor(Y.DEFAULT_JOINT_POS) + alpha * a)
+    finally:
+        env.args.residual = True
+
+
+def test_actuation_profiles_land_in_the_model(env):
+    # paper's table (mechanics kp/kd/alpha and stiff kp/kd) per joint group
+    table = {"left_hip_pitch_joint": (40.18, 2.56, 0.548, 100, 2.0), "left_hip_roll_joint": (99.10, 6.31, 0.351, 100, 2.0),
+             "left_knee_joint": (99.10, 6.31, 0.351, 150, 4.0), "left_ankle_pitch_joint": (28.50, 1.81, 0.439, 40, 2.0),
+             "waist_yaw_joint": (40.18, 2.56, 0.548, 150, 4.0), "waist_roll_joint": (28.50, 1.81, 0.439, 150, 4.0),
+             "right_elbow_joint": (14.25, 0.91, 0.439, 40, 5.0), "left_wrist_roll_joint": (14.25, 0.91, 0.439, 4, 0.2),
+             "right_wrist_yaw_joint": (16.78, 1.07, 0.075, 4, 0.2)}
+    effort = {"7520-14": 88, "7520-22": 139, "2x5020": 50, "5020": 25, "4010": 5}
+    for profile in ["mechanics", "stiff"]:
+        mjm = Y.load_model(profile)
+        prof = Y.actuation_profile(profile)
+        np.testing.assert_allclose(mjm.actuator_gainprm[:, 0], prof["kp"])
+        np.testing.assert_allclose(mjm.actuator_biasprm[:, 1], -prof["kp"])
+        np.testing.assert_allclose(mjm.actuator_biasprm[:, 2], -prof["kd"])
+        np.testing.assert_allclose(mjm.actuator_forcerange[:, 1], prof["effort_limit"])
+        for name, (kp, kd, alpha, skp, skd) in table.items():
+            j = Y.JOINT_NAMES.index(name)
+            assert mjm.actuator_forcerange[j, 1] == effort[Y.joint_motor(name)]
+            if profile == "mechanics":
+                assert abs(prof["kp"][j] - kp) < 0.01 and abs(prof["kd"][j] - kd) < 0.01
+                assert abs(prof["action_scale"][j] - alpha) < 0.001
+            else:
+                assert prof["kp"][j] == skp and prof["kd"][j] == skd and prof["action_scale"][j] == 0.5
+    # mechanics gains equal the XML's defaults, and the env's device model carries them
+    xml = mujoco.MjModel.from_xml_path(str(Y.SCENE_XML))
+    np.testing.assert_allclose(Y.actuation_profile("mechanics")["kp"], xml.actuator_gainprm[:, 0], rtol=1e-4)
+    np.testing.assert_allclose(env.m.actuator_gainprm.numpy().reshape(-1, 29, 10)[0, :, 0],
+                               Y.actuation_profile("mechanics")["kp"], rtol=1e-6)
+
+
+def test_contact_forces_carry_the_weight(env):
+    on_reference(env, clip=0)
+    for _ in range(10):
+        env.step(torch.zeros(N_ENVS, 29))
+    fz = env.foot_force[:, :, 2].sum(-1)
+    mg = env.mjm.body_subtreemass[1] * 9.81
+    assert ((fz > 0.7 * mg) & (fz < 1.3 * mg)).all(), (fz, mg)
+    assert (env.privileged()[:, 129:131] == 1).all()  # both feet in contact
+    # per-world friction (DR table) lands in the contacts of that world (foot capsules have priority)
+    env.friction.copy_(torch.linspace(0.3, 1.2, N_ENVS))
+    env.geom_friction[:, env.foot_geoms, 0] = env.friction[:, None]
+    env.step(torch.zeros(N_ENVS, 29))
+    n = int(env.nacon[0])
+    world = env.con_world[:n].long()
+    torch.testing.assert_close(env.con_friction[:n, 0], env.friction[world])
+
+
+def test_nan_world_is_reset_and_counted(env):
+    env.reset()
+    env.read_stats()
+    env.qvel[1, 10] = float("nan")
+    env.step(torch.zeros(N_ENVS, 29))
+    assert torch.isfinite(env.qpos).all() and torch.isfinite(env.qvel).all()
+    assert env.read_stats()["env/nan_resets"] == 1.0
+
+
+# ------------------------------------------------------------------------------------------------------
+# adaptive sampling, hand forces
+# ------------------------------------------------------------------------------------------------------
+def test_sampling_probabilities_follow_failures(env):
+    lib = env.lib
+    s = Y.AdaptiveSampler(lib)
+    uniform = s.clip_prob.clone()
+    torch.testing.assert_close(uniform, torch.full((3,), 1 / 3))
+    clip, frame = torch.full((50,), 1), torch.full((50,), 30)
+    for _ in range(20):
+        s.record_failures(clip, frame, torch.ones(50, dtype=torch.bool))
+    s.refresh()
+    assert s.clip_prob[1] > s.clip_prob[0] and s.clip_prob[1] > s.clip_prob[2]
+    assert abs(float(s.clip_prob.sum()) - 1.0) < 1e-6
+    assert s.clip_prob.min() >= 0.8 / 3 - 1e-6  # the uniform share keeps coverage
+    pp = s.phase_prob(1)
+    assert int(pp.argmax()) == 30
+    base = float(pp[0])
+    # forward kernel (1, 0.8, 0.64): frames 29 and 28 get 0.8 and 0.64 of frame 30's failure share
+    torch.testing.assert_close((pp[29] - base) / (pp[30] - base), torch.tensor(0.8), atol=1e-4, rtol=0)
+    torch.testing.assert_close((pp[28] - base) / (pp[30] - base), torch.tensor(0.64), atol=1e-4, rtol=0)
+    assert float(pp[31]) == pytest.approx(base)
+    # samples follow the probabilities
+    torch.manual_seed(0)
+    c, f = s.sample(40000)
+    freq = torch.bincount(c, minlength=3).float() / 40000
+    torch.testing.assert_close(freq, s.clip_prob, atol=0.01, rtol=0)
+    f1 = f[c == 1]
+    assert (f1 >= 0).all() and (f1 <= lib.clip_len[1] - 2).all()
+    assert abs(float((f1 == 30).float().mean()) - float(pp[30])) < 0.01
+    # the cap (200/N clips) holds
+    s2 = Y.AdaptiveSampler(lib, cap=1.2)  # 0.4 of the mass at most for 3 clips
+    for _ in range(200):
+        s2.record_failures(clip, frame, torch.ones(50, dtype=torch.bool))
+    s2.refresh()
+    assert float(s2.clip_prob.max()) <= 0.4 + 1e-6
+    assert 0.0 < float(s.entropy()) < 1.0
+
+
+def test_hand_forces_capped_and_torque_feasible(env):
+    env.reset()
+    env.set_state_to_reference()
+    env.step(torch.zeros(N_ENVS, 29))  # fresh bias torques
+    for _ in range(25):
+        xaxis, xanchor, bias = env.xaxis.clone(), env.xanchor.clone(), env.qfrc_bias.clone()
+        stale = ~torch.isfinite(bias).all(-1)  # a world reset by the last step: no force this step
+        bias = torch.nan_to_num(bias, nan=0.0)
+        env._hand_force()
+        F = env.hf_force
+        assert (F.norm(dim=-1) <= 20.0 + 1e-4).all()
+        assert (F[stale] == 0).all()
+        # resisting torques J^T F of the waist + arm joints, with the bias torques, within the effort limits
+        p = env.hand_force_point()
+        ar = torch.arange(N_ENVS)
+        joints = env.arm_joints[env.hf_side]
+        jac = torch.cross(xaxis[ar[:, None], joints + 1], p[:, None] - xanchor[ar[:, None], joints + 1], dim=-1)
+        tau = (jac * F[:, None]).sum(-1).abs() + bias[ar[:, None], joints + 6].abs()
+        assert (tau <= env.effort[joints] + 1e-3).all()
+        # applied through xfrc_applied on the chosen wrist-yaw link only
+        body = env.hand_ids[env.hf_side]
+        torch.testing.assert_close(env.xfrc[ar, body, :3], F)
+        assert float(env.xfrc.abs().sum()) == pytest.approx(float(env.xfrc[ar, body].abs().sum()))
+        env.step(torch.zeros(N_ENVS, 29))
+    assert float(env.hf_force.norm(dim=-1).max()) > 0.0
+
+
+# ------------------------------------------------------------------------------------------------------
+# PPO and the run
+# ------------------------------------------------------------------------------------------------------
+def test_ppo_update_lowers_loss_on_fixed_batch():
+    torch.manual_seed(0)
+    lay = Y.obs_layout(True, 4)
+    actor, critic = Y.Actor(lay["block_dim"], 4), Y.Critic(lay["block_dim"], 4)
+    n = 256
+    obs, cobs = torch.randn(n, lay["obs_dim"]), torch.randn(n, lay["critic_dim"])
+    with torch.no_grad():
+        mu = actor(obs)
+        sigma = actor.log_std.exp().expand_as(mu)
+        actions = mu + sigma * torch.randn_like(mu)
+        logp = torch.distributions.Normal(mu, sigma).log_prob(actions).sum(-1)
+        values = critic(cobs)
+    batch = {"obs": obs, "critic_obs": cobs, "actions": actions, "logprobs": logp, "mu": mu, "sigma": sigma,
+             "advantages": torch.randn(n), "returns": torch.randn(n), "values": values}
+    args = Y.Args(num_envs=4)
+    before = float(Y.ppo_loss(actor, critic, batch, args)[0])
+    opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=1e-3)
+    stats, lr = Y.ppo_update(actor, critic, opt, batch, args, 1e-3)
+    after = float(Y.ppo_loss(actor, critic, batch, args)[0])
+    assert after < before
+    assert set(stats) >= {"loss/policy", "loss/value", "loss/entropy", "loss/kl"} and lr > 0
+
+
+def test_gae_bootstraps_and_stops_at_episode_ends():
+    r = torch.tensor([[1.0], [1.0], [1.0]])
+    v = torch.zeros(3, 1)
+    done = torch.tensor([[False], [True], [False]])
+    adv, ret = Y.compute_gae(r, v, done, torch.tensor([10.0]), 0.5, 1.0)
+    torch.testing.assert_close(ret[:, 0], torch.tensor([1.5, 1.0, 1.0 + 0.5 * 10.0]))
+
+
+def test_short_run_writes_events_and_checkpoint_that_resumes(clip_dir, tmp_path):
+    run = tmp_path / "run"
+    base = dict(motions=str(clip_dir), num_envs=2, num_steps=4, num_minibatches=2, update_epochs=1, device="cpu",
+                run_dir=str(run), save_every=1)
+    Y.main(Y.Args(iterations=2, **base))
+    assert list(run.glob("events.out.tfevents.*"))
+    assert (run / "clip_stats.csv").read_text().startswith("clip,frames,failure_ema")
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck["format"] == "yahmp-1" and ck["iteration"] == 2 and ck["env_steps"] == 2 * 4 * 2
+    for k in ["config", "actor", "critic", "optimizer", "meta"]:
+        assert k in ck
+    meta = ck["meta"]
+    assert set(meta) >= {"joint_names", "tracked_bodies", "anchor_body", "physics_dt", "control_dt", "decimation",
+                         "actuation", "kp", "kd", "action_scale", "effort_limit", "default_joint_pos", "residual",
+                         "ref_vel", "history", "command_dim", "block_dim", "obs_dim", "obs_layout", "privileged_dim"}
+    assert meta["obs_dim"] == 1727 and meta["block_dim"] == 157 and meta["privileged_dim"] == 132
+    actor = Y.Actor(meta["block_dim"], meta["history"])
+    actor.load_state_dict(ck["actor"])
+    assert float(actor.normalizer.count) == 2 * 4 * 2
+    # refuses an existing run directory without --overwrite
+    with pytest.raises(SystemExit):
+        Y.main(Y.Args(iterations=1, **base))
+    # resume continues: iteration counter, env steps, normalizer statistics, optimizer state
+    Y.main(Y.Args(iterations=3, resume=str(run / "checkpoint.pt"), **{k: v for k, v in base.items() if k != "run_dir"}))
+    ck2 = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck2["iteration"] == 3 and ck2["env_steps"] == 3 * 4 * 2
+    assert float(ck2["actor"]["normalizer.count"]) == 3 * 4 * 2
+    assert ck2["optimizer"]["state"][0]["step"] > ck["optimizer"]["state"][0]["step"]
+    # ONNX export of the actor reproduces the torch mean
+    ort = pytest.importorskip("onnxruntime")
+    onnx_path = Y.export_onnx(str(run / "checkpoint.pt"))
+    actor.load_state_dict(ck2["actor"])
+    x = torch.randn(3, 1727)
+    sess = ort.InferenceSession(str(onnx_path))
+    out = sess.run(["actions"], {"obs": x.numpy()})[0]
+    np.testing.assert_allclose(out, actor(x).detach().numpy(), atol=1e-4)
+    import onnx
+    props = {p.key: p.value for p in onnx.load(str(onnx_path)).metadata_props}
+    assert props["observation_dim"] == "1727" and props["action_semantics"] == "residual_joint_position"
+
+
+def test_torchrun_two_ranks_gloo_identical_parameters(clip_dir, tmp_path):
+    """2 processes (gloo on CPU): envs split, gradients all-reduced; both ranks end with identical parameters."""
+    import os
+    import subprocess
+    import sys
+    wrapper = tmp_path / "wrap.py"
+    wrapper.write_text(
+        "import os, sys, torch, tyro\n"
+        f"sys.path.insert(0, {str(Y.ROOT)!r})\n"
+        "import yahmp_ppo as Y\n"
+        "actor, critic = Y.main(tyro.cli(Y.Args))\n"
+        "torch.save({'actor': actor.state_dict(), 'critic': critic.state_dict()},\n"
+        f"           os.path.join({str(tmp_path)!r}, 'rank' + os.environ['RANK'] + '.pt'))\n")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(wrapper),
+           "--motions", str(clip_dir), "--num-envs", "4", "--num-steps", "4", "--num-minibatches", "2",
+           "--update-epochs", "1", "--iterations", "2", "--device", "cpu", "--run-dir", str(tmp_path / "run")]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=False) for r in (0, 1))
+    for part in ("actor", "critic"):
+        for k in r0[part]:
+            torch.testing.assert_close(r0[part][k], r1[part][k], rtol=0, atol=0)
+    ck = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert ck["env_steps"] == 2 * 4 * 4  # 2 iterations x 4 steps x 4 envs in total (2 per rank)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not __import__("os").environ.get("YAHMP_SLOW"), reason="slow (~6 min on 2 CPU cores): YAHMP_SLOW=1")
+@pytest.mark.xfail(reason="not reached at CPU scale (8 envs, 200 iterations) with the paper's PPO settings: the "
+                   "adaptive lr sits at its 1e-5 floor (KL ~0.02 per update), the std stays ~1.0, and with std 1.0 "
+                   "the action-rate penalty makes per-step rewards negative, so episodes get shorter", strict=False)
+def test_learning_smoke_standing_clip(tmp_path):
+    """A few hundred CPU iterations on one quiet standing clip: the policy keeps episodes longer than the
+    zero-action policy does (both with the default randomization: reset perturbations and pushes)."""
+    clips = tmp_path / "clips"
+    clips.mkdir()
+    write_clip(clips / "stand.npz", standing_qpos(250))
+    n = 8
+    torch.manual_seed(0)
+    zero_env = Y.TrackingEnv(Y.Args(num_envs=n, device="cpu", motions=str(clips)))
+    for _ in range(300):
+        zero_env.step(torch.zeros(n, 29))
+    zero_len = zero_env.read_stats()["episode/length_s"]
+    args = Y.Args(num_envs=n, device="cpu", motions=str(clips), iterations=200, run_dir=str(tmp_path / "run"),
+                  save_every=1000)
+    actor, _ = Y.main(args)
+    env = Y.TrackingEnv(Y.Args(num_envs=n, device="cpu", motions=str(clips)))
+    _, obs, _ = env.observations()
+    with torch.no_grad():
+        for _ in range(300):
+            obs = env.step(actor(obs))[0]
+    assert env.read_stats()["episode/length_s"] > zero_len
+
+
+def test_benchmark_runs_on_cpu(clip_dir, capsys):
+    """--benchmark at tiny sizes (no timing asserted): prints the one table."""
+    Y.main(Y.Args(benchmark=True, benchmark_iterations=1, motions=str(clip_dir), num_envs=2, num_steps=2,
+                  num_minibatches=1, update_epochs=1, device="cpu"))
+    out = capsys.readouterr().out
+    for key in ["end-to-end env steps/s", "physics-only env steps/s", "physics", "observation", "obs_reward_reset",
+                "sampling", "policy", "ppo_update", "flags: ref_vel=True history=10"]:
+        assert key in out
