@@ -327,18 +327,19 @@ def load_clip(path: Path, body_names: list[str]) -> dict[str, np.ndarray]:
         z = np.load(path, allow_pickle=False)
     except Exception as e:  # noqa: BLE001
         fail(f"cannot read ({e})")
-    keys = ["fps", "joint_names", "body_names", "joint_pos", "joint_vel", "body_pos_w", "body_quat_w",
-            "body_lin_vel_w", "body_ang_vel_w"]
-    missing = [k for k in keys if k not in z.files]
-    if missing:
-        fail(f"missing keys {missing}")
-    if abs(float(z["fps"]) - 50.0) > 1e-6:
-        fail(f"fps is {float(z['fps'])}, expected 50")
-    if list(z["joint_names"]) != JOINT_NAMES:
-        fail("joint_names differ from the model's")
-    if list(z["body_names"]) != body_names:
-        fail("body_names differ from the model's")
-    out = {k: np.asarray(z[k], dtype=np.float32) for k in keys[3:]}
+    with z:
+        keys = ["fps", "joint_names", "body_names", "joint_pos", "joint_vel", "body_pos_w", "body_quat_w",
+                "body_lin_vel_w", "body_ang_vel_w"]
+        missing = [k for k in keys if k not in z.files]
+        if missing:
+            fail(f"missing keys {missing}")
+        if abs(float(z["fps"]) - 50.0) > 1e-6:
+            fail(f"fps is {float(z['fps'])}, expected 50")
+        if list(z["joint_names"]) != JOINT_NAMES:
+            fail("joint_names differ from the model's")
+        if list(z["body_names"]) != body_names:
+            fail("body_names differ from the model's")
+        out = {k: np.asarray(z[k], dtype=np.float32) for k in keys[3:]}
     T = out["joint_pos"].shape[0]
     if T < 2:
         fail("fewer than 2 frames")
@@ -352,29 +353,153 @@ def load_clip(path: Path, body_names: list[str]) -> dict[str, np.ndarray]:
 
 class MotionLibrary:
     """All clips concatenated: frame g of clip c is row clip_start[c] + g of the flat tensors. Keeps only what
-    the environment reads: joints and the pelvis + 13 tracked bodies (index 0 = pelvis, 1..13 = TRACKED_BODIES)."""
+    the environment reads: joints and the pelvis + 13 tracked bodies (index 0 = pelvis, 1..13 = TRACKED_BODIES).
 
-    def __init__(self, spec: str, model_body_names: list[str], device: str):
+    Storage per frame (issue 7 "Memory": 12,000 clips x 10 s x 50 Hz = 6 M frames in < 4 GB):
+      command  (F, 71) float32  284 B  the fp32 clip values, bit for bit: joint_pos 29 | joint_vel 29 | pelvis
+                                       pos 3 | quat 4 | lin vel 3 | ang vel 3 (the actor's command c_t, eq. 1,
+                                       and the pelvis terms of rewards/terminations read exactly these)
+      body_i16 (F, 13, 6) int16 156 B  tracked bodies (rewards, terminations, metrics only): position offset
+                                       from the ref pelvis in WORLD axes, fixed point 2^-14 m (|offset| < 2 m,
+                                       error <= 3.1e-5 m; pos_w = pelvis_pos_w + offset) | orientation as
+                                       "smallest three" int16 (the largest |component| dropped and rebuilt from
+                                       the unit norm; 15-bit values, step 2^-14; the low bits of the three
+                                       carry the dropped index (2 bits) and the sign of the quaternion, so
+                                       q, not just +-q, comes back; angle error ~1e-4 rad)
+      body_f16 (F, 13, 6) float16 156 B tracked bodies' world linear | angular velocity (relative error
+                                       <= 2^-11 = 4.9e-4)
+      frame_clip (F,) int32       4 B  clip of every frame (sampler)
+    = 600 B/frame (was 968: 240 fp32 + an int64 frame_clip) -> 3.6 GB (3.35 GiB) for 6 M frames (was 5.8 GB).
+    Loading: one header pass (the frame count of each file, ~0.1 ms) to preallocate the host arrays, then a
+    thread pool reads, checks and encodes the clips straight into their rows (file reads, CRCs and numpy
+    kernels release the GIL; the zip/npy parsing does not), and one host->device copy per tensor. Measured
+    on 2 shared CPU cores: ~2.7 ms per 500-frame clip (~1.5 of it np.load + checks), i.e. ~33 s for 12,000
+    clips from the page cache. Sampling (AdaptiveSampler) is O(log C + log F) per sample (searchsorted on
+    cumulative sums) and reads O(1) rows here per environment."""
+
+    POS_SCALE = 2.0 ** -14  # m per int16 step of a tracked body's offset from the pelvis (range +-2 m)
+    QUAT_SCALE = 2.0 ** -14  # per step of a smallest-three component (|c| <= 1/sqrt(2) < 2^15 steps / 2)
+
+    def __init__(self, spec: str, model_body_names: list[str], device: str, workers: Optional[int] = None):
+        from concurrent.futures import ThreadPoolExecutor
         self.paths = resolve_motion_paths(spec)
         keep = [model_body_names.index(n) for n in ["pelvis"] + TRACKED_BODIES]
-        cols = {k: [] for k in ["joint_pos", "joint_vel", "body_pos_w", "body_quat_w", "body_lin_vel_w",
-                                "body_ang_vel_w"]}
-        lengths = []
-        for p in self.paths:
-            clip = load_clip(p, model_body_names)
-            for k in cols:
-                cols[k].append(clip[k] if k.startswith("joint") else clip[k][:, keep])
-            lengths.append(clip["joint_pos"].shape[0])
-        cat = {k: torch.from_numpy(np.concatenate(v)).to(device) for k, v in cols.items()}
-        self.joint_pos, self.joint_vel = cat["joint_pos"], cat["joint_vel"]  # (F, 29)
-        self.body_pos, self.body_quat = cat["body_pos_w"], cat["body_quat_w"]  # (F, 14, 3) / (F, 14, 4)
-        self.body_lin_vel, self.body_ang_vel = cat["body_lin_vel_w"], cat["body_ang_vel_w"]  # (F, 14, 3)
+        if workers is None:
+            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+            workers = min(8, cores)  # the zip/npy parsing holds the GIL: more threads than cores only contend
+        pool = ThreadPoolExecutor(max(1, workers))
+        try:
+            lengths = list(pool.map(lambda p: self._clip_frames(p, model_body_names), self.paths))
+            F = int(sum(lengths))
+            starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+            host = {"command": np.empty((F, 71), np.float32), "body_i16": np.empty((F, 13, 6), np.int16),
+                    "body_f16": np.empty((F, 13, 6), np.float16)}
+            for _ in pool.map(lambda i: self._fill(host, int(starts[i]), lengths[i], self.paths[i],
+                                                   model_body_names, keep), range(len(self.paths))):
+                pass
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+        self.command = torch.from_numpy(host["command"]).to(device)  # (F, 71) fp32
+        self.body_i16 = torch.from_numpy(host["body_i16"]).to(device)  # (F, 13, 6) int16
+        self.body_f16 = torch.from_numpy(host["body_f16"]).to(device)  # (F, 13, 6) fp16
+        del host
+        self.joint_pos, self.joint_vel = self.command[:, 0:29], self.command[:, 29:58]  # (F, 29) views
         self.clip_len = torch.tensor(lengths, device=device, dtype=torch.long)  # (C,)
         self.clip_start = torch.cumsum(self.clip_len, 0) - self.clip_len  # (C,)
-        self.num_clips, self.num_frames = len(lengths), int(sum(lengths))
+        self.num_clips, self.num_frames = len(lengths), F
         self.names = [p.stem for p in self.paths]
         # clip index of every flat frame (for the per-frame failure statistics)
-        self.frame_clip = torch.repeat_interleave(torch.arange(self.num_clips, device=device), self.clip_len)
+        self.frame_clip = torch.repeat_interleave(torch.arange(self.num_clips, device=device, dtype=torch.int32),
+                                                  self.clip_len)
+        per_frame = [self.command, self.body_i16, self.body_f16, self.frame_clip]
+        self.nbytes = sum(t.numel() * t.element_size() for t in per_frame)
+        self.bytes_per_frame = self.nbytes / max(F, 1)
+
+    # ------------------------------------------------------------------ loading (host side, worker threads)
+    @staticmethod
+    def _clip_frames(path: Path, body_names: list[str]) -> int:
+        """Frame count from the joint_pos.npy header (no data read); a file this cannot parse goes through
+        load_clip, which stops with its error."""
+        import zipfile
+        try:
+            with zipfile.ZipFile(path) as zf, zf.open("joint_pos.npy") as f:
+                version = np.lib.format.read_magic(f)
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape = read(f)[0]
+            if len(shape) == 2 and shape[0] >= 2:
+                return int(shape[0])
+        except Exception:  # noqa: BLE001
+            pass
+        return int(load_clip(path, body_names)["joint_pos"].shape[0])
+
+    @classmethod
+    def _fill(cls, host: dict, start: int, T: int, path: Path, body_names: list[str], keep: list[int]):
+        """Read, check and encode one clip into rows start .. start+T of the preallocated host arrays."""
+        clip = load_clip(path, body_names)
+        if clip["joint_pos"].shape[0] != T:
+            raise SystemExit(f"error: {path}: changed while loading ({clip['joint_pos'].shape[0]} frames, "
+                             f"header said {T})")
+        rows = slice(start, start + T)
+        bp, bq = clip["body_pos_w"][:, keep], clip["body_quat_w"][:, keep]  # (T, 14, .)
+        bv, bw = clip["body_lin_vel_w"][:, keep], clip["body_ang_vel_w"][:, keep]
+        cmd = host["command"][rows]
+        cmd[:, 0:29], cmd[:, 29:58] = clip["joint_pos"], clip["joint_vel"]
+        cmd[:, 58:61], cmd[:, 61:65], cmd[:, 65:68], cmd[:, 68:71] = bp[:, 0], bq[:, 0], bv[:, 0], bw[:, 0]
+        offset = bp[:, 1:] - bp[:, :1]  # (T, 13, 3) world axes, fp32 as the decoder adds it back
+        far = float(np.abs(offset).max())
+        if far >= 32767 * cls.POS_SCALE:
+            raise SystemExit(f"error: {path}: a tracked body is {far:.2f} m from the pelvis along an axis "
+                             f"(the library stores offsets under 2 m)")
+        host["body_i16"][rows, :, 0:3] = np.rint(offset / cls.POS_SCALE).astype(np.int16)
+        host["body_i16"][rows, :, 3:6] = cls.encode_quat(bq[:, 1:])
+        vel = np.concatenate([bv[:, 1:], bw[:, 1:]], -1)
+        if float(np.abs(vel).max()) >= 65504.0:
+            raise SystemExit(f"error: {path}: a tracked body velocity exceeds the float16 range")
+        host["body_f16"][rows] = vel.astype(np.float16)
+
+    @classmethod
+    def encode_quat(cls, q: np.ndarray) -> np.ndarray:
+        """(..., 4) w,x,y,z -> (..., 3) int16 smallest three: bit 0 of the first two = the dropped index, bit 0
+        of the third = the sign flip that made the dropped component positive; value = (stored >> 1) * 2^-14.
+        Component-major (4, n) arithmetic: numpy is slow along a last axis of 4."""
+        shape = q.shape[:-1]
+        c = np.ascontiguousarray(q.reshape(-1, 4).T, dtype=np.float32)  # (4, n)
+        c /= np.sqrt((c * c).sum(0))  # fp32: 1e-7 << the 6e-5 step
+        a = np.abs(c)
+        idx = np.where(a[1] > a[0], 1, 0)  # argmax (first on ties) by pairwise comparisons
+        idx = np.where(np.maximum(a[2], a[3]) > np.maximum(a[0], a[1]), np.where(a[3] > a[2], 3, 2), idx)
+        flip = np.choose(idx, c) < 0
+        rest = np.stack([np.where(idx > j, c[j], c[j + 1]) for j in range(3)])  # the other three, in order
+        k = np.rint(rest * np.float32(1.0 / cls.QUAT_SCALE)).astype(np.int16)  # |k| <= 11586
+        s = np.where(flip, -k, k) << 1
+        s[0] |= (idx & 1).astype(np.int16)
+        s[1] |= (idx >> 1).astype(np.int16)
+        s[2] |= flip.astype(np.int16)
+        return s.T.reshape(shape + (3,))
+
+    @staticmethod
+    def decode_quat(s: torch.Tensor) -> torch.Tensor:
+        """Inverse of encode_quat: (..., 3) int16 -> (..., 4) unit float32 quaternions (elementwise ops only)."""
+        s = s.int()
+        idx = (s[..., 0] & 1) | ((s[..., 1] & 1) << 1)
+        sign = 1.0 - 2.0 * (s[..., 2] & 1).float()
+        r0, r1, r2 = ((s >> 1).float() * MotionLibrary.QUAT_SCALE).unbind(-1)
+        big = (1.0 - r0 * r0 - r1 * r1 - r2 * r2).clamp(min=0.0).sqrt()
+        q = torch.stack([torch.where(idx == 0, big, r0), torch.where(idx == 1, big, torch.where(idx > 1, r1, r0)),
+                         torch.where(idx == 2, big, torch.where(idx > 2, r2, r1)), torch.where(idx == 3, big, r2)], -1)
+        return q * (sign / q.norm(dim=-1)).unsqueeze(-1)
+
+    # ------------------------------------------------------------------ lookup (device side)
+    def frames(self, g: torch.Tensor) -> dict:
+        """Reference quantities at flat frames g (N,): q, qd (N, 29) and pos, quat, lin_vel, ang_vel (N, 14, .)
+        of the pelvis (index 0, the exact fp32 values) and the 13 tracked bodies (decoded)."""
+        c, bi, bf = self.command[g], self.body_i16[g], self.body_f16[g].float()
+        pelvis = c[:, None, 58:61]
+        return {"q": c[:, 0:29], "qd": c[:, 29:58],
+                "pos": torch.cat([pelvis, pelvis + bi[..., 0:3].float() * self.POS_SCALE], 1),
+                "quat": torch.cat([c[:, None, 61:65], self.decode_quat(bi[..., 3:6])], 1),
+                "lin_vel": torch.cat([c[:, None, 65:68], bf[..., 0:3]], 1),
+                "ang_vel": torch.cat([c[:, None, 68:71], bf[..., 3:6]], 1)}
 
 
 # ======================================================================================================
@@ -780,9 +905,7 @@ class TrackingEnv:
         clip = self.clip if clip is None else clip
         frame = self.frame if frame is None else frame
         g = self.lib.clip_start[clip] + frame
-        L = self.lib
-        return {"q": L.joint_pos[g], "qd": L.joint_vel[g], "pos": L.body_pos[g], "quat": L.body_quat[g],
-                "lin_vel": L.body_lin_vel[g], "ang_vel": L.body_ang_vel[g]}  # bodies (N, 14, .), 0 = pelvis
+        return self.lib.frames(g)  # q, qd (N, 29); bodies (N, 14, .), 0 = pelvis (exact fp32), 1.. = tracked
 
     def robot_state(self) -> dict:
         """Robot pelvis, tracked bodies (positions, orientations, origin velocities), joints."""
@@ -953,10 +1076,11 @@ class TrackingEnv:
         self._fill_history(mask)
 
     def _fill_history(self, mask: torch.Tensor) -> torch.Tensor:
-        """Reset envs: history filled with the current (noise-free) block; returns the current block."""
+        """The current (noise-free) block b_t becomes cur_block for every env (it joins the history at the next
+        step); reset envs get their whole history filled with it. Returns the current block."""
         block = self.current_block()
         self.history_buf.copy_(torch.where(mask[:, None, None], block[:, None], self.history_buf))
-        self.cur_block.copy_(torch.where(mask[:, None], block, self.cur_block))
+        self.cur_block.copy_(block)
         return block
 
     def _reset_mask(self, mask: torch.Tensor):
@@ -1233,6 +1357,21 @@ class Critic(nn.Module):
         return self.mlp(torch.cat(parts, -1)).squeeze(-1)
 
 
+def layer_init(net: nn.Module, head_gain: float) -> nn.Module:
+    """CleanRL's initialization: orthogonal weights (gain sqrt 2) and zero biases for every hidden Linear/Conv1d,
+    gain `head_gain` for the output layer (0.01 for the policy mean: the residual policy starts by playing the
+    reference; 1.0 for the value). It keeps the hidden activations at unit scale: with PyTorch's default init
+    the features entering the LayerNorm shrink to ~0.08 std, the LayerNorm amplifies every Adam step ~13x, and
+    20 mini-batch steps at lr 1e-5 already move the policy by KL ~0.05 (measured), so the adaptive learning rate
+    collapses to its floor and the std never moves. With this init the same steps give KL ~3e-4."""
+    layers = [m for m in net.modules() if isinstance(m, (nn.Linear, nn.Conv1d))]
+    for m in layers:
+        nn.init.orthogonal_(m.weight, math.sqrt(2))
+        nn.init.zeros_(m.bias)
+    nn.init.orthogonal_(net.mlp[-1].weight, head_gain)
+    return net
+
+
 # ======================================================================================================
 # PPO UPDATE (paper's PPO table; rsl_rl's adaptive learning rate on the KL)
 # ======================================================================================================
@@ -1473,14 +1612,8 @@ def main(args: Args):
         print(f"env: {env.N} worlds x {world_size} rank(s) on {args.device}, {env.lib.num_clips} clips "
               f"({env.lib.num_frames * CONTROL_DT:.0f} s), obs {env.obs_dim}, critic {env.critic_dim}, "
               f"ready in {time.time() - t0:.1f} s", flush=True)
-    actor = Actor(env.block_dim, args.history, init_std=args.init_std).to(device)
-    # CleanRL's policy-head init (orthogonal, gain 0.01, zero bias): the initial mean is ~0, i.e. the residual
-    # policy starts by playing the reference. Without it, the LayerNorm before the head (unit-scale features)
-    # makes the mean ~100x more sensitive to Adam steps in KL terms, and the adaptive learning rate collapses
-    # to its floor with the std stuck at its initial value (measured on CPU runs).
-    nn.init.orthogonal_(actor.mlp[-1].weight, 0.01)
-    nn.init.zeros_(actor.mlp[-1].bias)
-    critic = Critic(env.block_dim, args.history).to(device)
+    actor = layer_init(Actor(env.block_dim, args.history, init_std=args.init_std), head_gain=0.01).to(device)
+    critic = layer_init(Critic(env.block_dim, args.history), head_gain=1.0).to(device)
     if world_size > 1:  # identical initial parameters on every rank
         for p in list(actor.parameters()) + list(critic.parameters()) + list(actor.buffers()) + list(critic.buffers()):
             torch.distributed.broadcast(p.data, 0)

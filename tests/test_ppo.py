@@ -147,6 +147,23 @@ def test_env_observation_shapes(env):
     assert torch.isfinite(obs2).all()
 
 
+def test_history_is_a_sliding_window_of_past_blocks(env):
+    """Over many steps, for every env that did not reset, the history shifts by one block and its newest entry
+    is the previous step's (noise-free) current block: eq. 3, t-H .. t-1, oldest first."""
+    torch.manual_seed(0)
+    env.reset()
+    obs = env.observations()[1]
+    for _ in range(12):
+        new_obs, _, _, terminated, truncated, _ = env.step(0.1 * torch.randn(N_ENVS, 29))
+        kept = ~(terminated | truncated)
+        hist_old = obs[:, 157:].view(N_ENVS, 10, 157)
+        hist_new = new_obs[:, 157:].view(N_ENVS, 10, 157)
+        assert kept.any()
+        torch.testing.assert_close(hist_new[kept, -1], obs[kept, :157], rtol=0, atol=0)
+        torch.testing.assert_close(hist_new[kept, :-1], hist_old[kept, 1:], rtol=0, atol=0)
+        obs = new_obs
+
+
 # ------------------------------------------------------------------------------------------------------
 # command block, rewards, terminations, actions
 # ------------------------------------------------------------------------------------------------------

@@ -1,0 +1,1252 @@
+"""yahmp_deploy.py: run a YAHMP policy on the Unitree G1 over ROS 2 (unitree_hg LowCmd/LowState), or the same
+control loop against MuJoCo (sim-to-sim).
+
+    python yahmp_deploy.py --ckpt model.pt --motion clip.npz                   # real robot (ROS 2, /lowstate, /lowcmd)
+    python yahmp_deploy.py --ckpt model.pt --motion a.npz b.npz --sim --autostart --viewer
+    python yahmp_deploy.py --onnx ../shared/policies/g1_yahmp.onnx --wrist-ref zero --motion clip.npz --sim --autostart
+    python yahmp_deploy.py --sim-robot-node                                      # MuJoCo G1 as a ROS 2 node
+
+Control loop (issue 6), one tick every 20 ms on a monotonic clock:
+  wait (fresh /lowstate) -> damp_init (kp 0, kd small) -> approach (smoothstep from the measured pose to the first
+  reference frame's joints) -> hold (until the start trigger) -> policy (50 Hz; paper eqs. 1-6) -> end (the policy
+  tracks the last frame held still, or a blend to the default pose) -> damping -> exit.
+Safety: damping at once (latched) on Ctrl-C, the e-stop button, /lowstate older than --stale-ms, pelvis tilt beyond
+--max-tilt-deg, NaN/inf in observation or action, a joint target outside the joint limits by more than
+--limit-margin (targets inside the margin are clipped to the limits).
+
+The observation is built here, by `build_observation` (a pure numpy function; SPEC.md "Observations"), and a test
+checks it against yahmp_ppo.py. rclpy and unitree_hg are imported only for the ROS modes, so --sim needs neither.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import mujoco
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+
+ROOT = Path(__file__).resolve().parent
+
+
+@dataclass
+class Args:
+    # --- policy -------------------------------------------------------------------------------------------
+    ckpt: Optional[str] = None
+    """SPEC checkpoint (.pt, format yahmp-1) to run with PyTorch on the CPU"""
+    onnx: Optional[str] = None
+    """ONNX policy to run with ONNX Runtime instead: the authors' released g1_yahmp.onnx or our --export-onnx file
+    (gains, default pose, action scale, joint names and observation layout are read from its metadata_props)"""
+    wrist_ref: Literal["recorded", "zero"] = "recorded"
+    """wrist joints of the reference as recorded, or set to 0 (command, residual base and approach target; issue 10:
+    the released policy was trained with the wrist reference at 0)"""
+    threads: int = 1
+    """intra-op threads of the inference engine (torch.set_num_threads / ORT intra_op_num_threads)"""
+    cpus: tuple[int, ...] = ()
+    """CPU cores to pin this process to (os.sched_setaffinity); empty = leave as is"""
+    # --- motions ------------------------------------------------------------------------------------------
+    motion: tuple[str, ...] = ()
+    """motion clips (SPEC .npz), a directory, a .txt list file or a glob; several are played back to back"""
+    loop: bool = False
+    """play the motion list again and again (until Ctrl-C, the e-stop button or --duration)"""
+    blend_s: float = 1.0
+    """seconds of blending between consecutive clips (joints lerp, pelvis slerp; the policy is not reset)"""
+    end: Literal["hold", "default"] = "hold"
+    """after the motion list: the policy tracks the last frame held still, or a blend to the default pose"""
+    end_hold_s: Optional[float] = None
+    """seconds in the end state before damping and exit; None = until Ctrl-C / e-stop (2 s with --autostart)"""
+    duration: Optional[float] = None
+    """stop (damping, exit) after this many seconds of policy control, whatever the motion list says"""
+    # --- robot / simulation -------------------------------------------------------------------------------
+    sim: bool = False
+    """in-process MuJoCo G1 (C MuJoCo, assets/scene.xml, 0.005 s) instead of the robot: no ROS needed"""
+    sim_robot_node: bool = False
+    """run ONLY the simulated robot, as a ROS 2 node that publishes /lowstate and subscribes /lowcmd"""
+    sim_pd: Literal["explicit", "implicit"] = "explicit"
+    """simulated motor drivers: explicit = tau = clip(kp (q* - q) + kd (dq* - dq) + tau_ff) computed every 5 ms and
+    applied as motor torques; implicit = MuJoCo position actuators loaded with the command's kp/kd (the integration
+    used in training, implicit in kd)"""
+    sim_band: bool = True
+    """simulated gantry: an elastic band holds the pelvis at the first reference frame's pose until the policy
+    starts (in-process) or --sim-band-release-s (node)"""
+    sim_band_release_s: float = 5.0
+    """--sim-robot-node: release the band this many seconds after the first LowCmd (negative: never)"""
+    sim_log: Optional[str] = None
+    """--sim-robot-node: write the received LowCmds (time, crc ok, modes, gains, targets) to this .npz on exit"""
+    sim_remote: tuple[str, ...] = ()
+    """--sim-robot-node: scripted wireless-remote presses BUTTONS@T (held 0.2 s, T s after the first LowCmd), e.g.
+    A@4 select@9: exercises --start and --estop over ROS 2"""
+    sim_duration: Optional[float] = None
+    """--sim-robot-node: exit after this many seconds (None: until SIGINT/SIGTERM)"""
+    realtime: bool = True
+    """--sim: pace the loop on the wall clock (False: as fast as possible; times are then simulated time)"""
+    viewer: bool = False
+    """--sim: show the MuJoCo viewer with the reference as a transparent ghost"""
+    scene: str = str(ROOT / "assets" / "scene.xml")
+    """MuJoCo scene (joint limits, effort limits and the simulated robot)"""
+    lowstate_topic: str = "/lowstate"
+    """ROS 2 topic of unitree_hg/msg/LowState"""
+    lowcmd_topic: str = "/lowcmd"
+    """ROS 2 topic of unitree_hg/msg/LowCmd"""
+    # --- state machine and safety -------------------------------------------------------------------------
+    autostart: bool = False
+    """start the policy as soon as the approach is done (simulation, tests) instead of waiting for a trigger"""
+    start: str = "A"
+    """wireless-remote button(s) that start the policy from hold, e.g. A, start, L1+A (Enter on the keyboard too)"""
+    estop: str = "select"
+    """wireless-remote button(s) that put the robot into damping at once (e-stop), e.g. select, L2+B"""
+    pre_damping_s: float = 1.0
+    """seconds of damping after the first fresh /lowstate, before the approach"""
+    approach_s: float = 2.5
+    """seconds of the smooth move from the measured pose to the first reference frame's joint pose"""
+    damping_kd: Optional[float] = None
+    """kd (N m s/rad) of the damping mode (kp = 0); None = the policy's kd per joint (0.9-6.3 for the mechanics
+    profile; also stable for the 5 ms explicit PD of the simulated robot, a flat 3 is not on the wrists)"""
+    exit_damping_s: float = 1.0
+    """seconds of damping commands sent before the process exits"""
+    wait_timeout_s: Optional[float] = None
+    """exit (code 3) when no fresh /lowstate arrived within this many seconds (None: wait forever)"""
+    stale_ms: float = 100.0
+    """damping when the latest /lowstate is older than this (checked every 5 ms between ticks on the robot)"""
+    max_tilt_deg: float = 60.0
+    """damping when the pelvis z axis tilts more than this from vertical"""
+    limit_margin: float = 1.0
+    """damping when a joint target leaves the joint range by more than this (rad); inside it targets are clipped
+    (the released policy's residual targets reach 0.6 rad beyond the ankle-pitch limit in normal tracking)"""
+    log: Optional[str] = None
+    """write a 50 Hz log (.npz: t, state, q, qd, tau_est, targets, kp, kd, reference, action, compute time)"""
+
+
+# ======================================================================================================
+# MODEL CONSTANTS (SPEC.md "Model")
+# ======================================================================================================
+JOINT_NAMES = [n + "_joint" for n in [
+    "left_hip_pitch", "left_hip_roll", "left_hip_yaw", "left_knee", "left_ankle_pitch", "left_ankle_roll",
+    "right_hip_pitch", "right_hip_roll", "right_hip_yaw", "right_knee", "right_ankle_pitch", "right_ankle_roll",
+    "waist_yaw", "waist_roll", "waist_pitch", "left_shoulder_pitch", "left_shoulder_roll", "left_shoulder_yaw",
+    "left_elbow", "left_wrist_roll", "left_wrist_pitch", "left_wrist_yaw", "right_shoulder_pitch",
+    "right_shoulder_roll", "right_shoulder_yaw", "right_elbow", "right_wrist_roll", "right_wrist_pitch",
+    "right_wrist_yaw"]]
+NUM_JOINTS, NUM_MOTORS = 29, 35  # LowCmd/LowState carry 35 motor slots; 0..28 are the joints
+DEFAULT_JOINT_POS = np.zeros(NUM_JOINTS, np.float32)
+for _name, _v in [("left_hip_pitch", -0.312), ("right_hip_pitch", -0.312), ("left_knee", 0.669), ("right_knee", 0.669),
+                  ("left_ankle_pitch", -0.363), ("right_ankle_pitch", -0.363), ("left_shoulder_pitch", 0.2),
+                  ("right_shoulder_pitch", 0.2), ("left_shoulder_roll", 0.2), ("right_shoulder_roll", -0.2),
+                  ("left_elbow", 0.6), ("right_elbow", 0.6)]:
+    DEFAULT_JOINT_POS[JOINT_NAMES.index(_name + "_joint")] = _v
+WRIST_IDS = [JOINT_NAMES.index(n) for n in JOINT_NAMES if "wrist" in n]
+PHYSICS_DT, CONTROL_DT, DECIMATION = 0.005, 0.02, 4
+STATES = ["wait", "damp_init", "approach", "hold", "policy", "end", "damping"]
+
+
+# ======================================================================================================
+# ACTOR (SPEC.md "Actor network", copied verbatim)
+# ======================================================================================================
+class Normalizer(nn.Module):
+    """Running mean/std of the inputs (updated from rollouts); y = (x - mean) / (std + 1e-2)."""
+    def __init__(self, dim: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+    @torch.no_grad()
+    def update(self, x: torch.Tensor):  # x (N, dim)
+        n = x.shape[0]; batch_mean = x.mean(0); batch_var = x.var(0, unbiased=False)
+        total = self.count + n; w = n / total
+        delta = batch_mean - self.mean
+        self.mean += w * delta
+        self.var += w * (batch_var - self.var + (1 - w) * delta**2)  # exact parallel-variance merge
+        self.count.copy_(total)
+    def forward(self, x):
+        return (x - self.mean) / (self.var.sqrt() + 1e-2)
+
+class HistoryEncoder(nn.Module):
+    """1D temporal conv net over the H past blocks. The paper's text gives (48, 24) channels, kernels (6, 4),
+    strides (2, 2), which cannot process 10 steps; we follow the authors' code: Conv1d(block->64, k4, s2), ELU,
+    Conv1d(64->32, k2, s1), ELU, flatten, Linear->128, ELU (the released ONNX has exactly these shapes).
+    Works for any H >= 4 (H < 4 is refused by Args validation)."""
+    def __init__(self, block_dim: int, history: int):
+        super().__init__()
+        self.block_dim, self.history = block_dim, history
+        length1 = (history - 4) // 2 + 1
+        kernel2 = 2 if length1 >= 2 else 1  # H = 4, 5: one step left after the first conv
+        self.net = nn.Sequential(nn.Conv1d(block_dim, 64, 4, 2), nn.ELU(), nn.Conv1d(64, 32, kernel2, 1), nn.ELU(),
+                                 nn.Flatten(), nn.Linear(32 * (length1 - kernel2 + 1), 128), nn.ELU())
+    def forward(self, hist):  # (N, H*block) -> (N, 128)
+        return self.net(hist.view(-1, self.history, self.block_dim).transpose(1, 2))
+
+def mlp(inp: int, out: int) -> nn.Sequential:
+    """(512, 512, 256, 128) ELU MLP, LayerNorm on the last hidden layer."""
+    return nn.Sequential(nn.Linear(inp, 512), nn.ELU(), nn.Linear(512, 512), nn.ELU(), nn.Linear(512, 256), nn.ELU(),
+                         nn.Linear(256, 128), nn.LayerNorm(128), nn.ELU(), nn.Linear(128, out))
+
+class Actor(nn.Module):
+    def __init__(self, block_dim: int, history: int, num_actions: int = 29, init_std: float = 1.0):
+        super().__init__()
+        self.block_dim, self.history = block_dim, history
+        self.normalizer = Normalizer(block_dim * (1 + history))
+        self.encoder = HistoryEncoder(block_dim, history) if history > 0 else None
+        self.mlp = mlp(block_dim + (128 if history > 0 else 0), num_actions)
+        self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_std)))
+    def forward(self, obs):  # (N, obs_dim) -> action mean (N, 29)
+        x = self.normalizer(obs)
+        cur, hist = x[:, : self.block_dim], x[:, self.block_dim :]
+        if self.encoder is not None:
+            cur = torch.cat([cur, self.encoder(hist)], dim=-1)
+        return self.mlp(cur)
+
+
+# ======================================================================================================
+# QUATERNIONS (w, x, y, z)
+# ======================================================================================================
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """(..., 4) w,x,y,z -> (..., 3, 3) rotation matrix (body -> world)."""
+    w, x, y, z = np.moveaxis(np.asarray(q), -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_yaw(q: np.ndarray) -> float:
+    w, x, y, z = q
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+def quat_slerp(a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+    d = float(np.dot(a, b))
+    if d < 0:
+        b, d = -b, -d
+    if d > 0.9995:
+        q = a + s * (b - a)
+    else:
+        th = math.acos(d)
+        q = (math.sin((1 - s) * th) * a + math.sin(s * th) * b) / math.sin(th)
+    return q / np.linalg.norm(q)
+
+
+def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
+    """(..., 4) -> (..., 3) axis * angle, shortest way."""
+    q = np.where(q[..., :1] < 0, -q, q)
+    v = q[..., 1:]
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    ang = 2 * np.arctan2(n, q[..., :1])
+    return np.where(n > 1e-12, v / np.maximum(n, 1e-12) * ang, 2 * v)
+
+
+# ======================================================================================================
+# OBSERVATION (paper eqs. 1-3; SPEC.md "Observations"): pure functions over numpy arrays
+# ======================================================================================================
+def quat_apply_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate v by q^-1 (world -> body) in float32: v + 2w (u x v) + 2 u x (u x v) with u = -q_xyz (the same
+    operations, in the same order, as the training script's torch version, so the results agree bit for bit)."""
+    q, v = np.asarray(q, np.float32), np.asarray(v, np.float32)
+    w, u = q[..., :1], -q[..., 1:]
+    t = np.float32(2.0) * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+GRAVITY_W = np.array([0.0, 0.0, -1.0], np.float32)
+
+
+def motion_command(ref: dict, ref_vel: bool = True) -> np.ndarray:
+    """c_t (64, or 35 without reference joint velocities) from one reference frame (float32): q_ref, qd_ref, the
+    reference pelvis linear velocity xy and yaw rate in the reference pelvis frame, its height, roll, pitch."""
+    quat = np.asarray(ref["root_quat"], np.float32)
+    v_loc = quat_apply_inv(quat, ref["root_lin_vel_w"])
+    w_loc = quat_apply_inv(quat, ref["root_ang_vel_w"])
+    w, x, y, z = quat
+    roll = np.arctan2(np.float32(2) * (w * x + y * z), np.float32(1) - np.float32(2) * (x * x + y * y))
+    pitch = np.arcsin(np.clip(np.float32(2) * (w * y - z * x), np.float32(-1), np.float32(1)))
+    parts = [np.asarray(ref["joint_pos"], np.float32)]
+    if ref_vel:
+        parts.append(np.asarray(ref["joint_vel"], np.float32))
+    parts += [v_loc[:2], w_loc[2:3], np.asarray(ref["root_pos"], np.float32)[2:3], np.array([roll, pitch], np.float32)]
+    return np.concatenate(parts)
+
+
+def proprioception(state: dict, last_action: np.ndarray, q_nom: np.ndarray) -> np.ndarray:
+    """p_t (93, float32): IMU gyro (pelvis frame), projected gravity R_pelvis^T [0,0,-1] from the IMU
+    quaternion, q - q_nom, qd, last action."""
+    gravity = quat_apply_inv(state["quat"], GRAVITY_W)
+    return np.concatenate([np.asarray(state["gyro"], np.float32), gravity,
+                           np.asarray(state["q"], np.float32) - np.asarray(q_nom, np.float32),
+                           np.asarray(state["dq"], np.float32), np.asarray(last_action, np.float32)])
+
+
+def build_observation(state: dict, ref_frame: dict, last_action: np.ndarray, history: Optional[np.ndarray], *,
+                      q_nom: np.ndarray = DEFAULT_JOINT_POS, ref_vel: bool = True, history_len: int = 10):
+    """Actor input [c_t, p_t, b_{t-H} .. b_{t-1}] (eq. 3; history oldest first, time-major) -> (obs, new_history).
+
+    state: quat (4, w,x,y,z) and gyro (3) of the pelvis IMU, q and dq (29) of the motors. ref_frame: joint_pos,
+    joint_vel (29), root_pos (3), root_quat (4), root_lin_vel_w, root_ang_vel_w (3, world). history: (H, block)
+    noise-free previous blocks, or None at the first step (filled with the current block). Pure: inputs are not
+    modified; new_history is the history to pass at the next step (the current block appended)."""
+    block = np.concatenate([motion_command(ref_frame, ref_vel), proprioception(state, last_action, q_nom)])
+    if history is None:
+        history = np.repeat(block[None], history_len, axis=0)
+    obs = np.concatenate([block, history.reshape(-1)]).astype(np.float32)
+    new_history = np.concatenate([history[1:], block[None]], axis=0) if len(history) else history
+    return obs, new_history
+
+
+# ======================================================================================================
+# POLICY: SPEC checkpoint (PyTorch) or ONNX (ONNX Runtime), with the metadata the loop needs
+# ======================================================================================================
+class Policy:
+    """Deterministic policy: __call__(obs (obs_dim,) float32) -> action (29,) float32; .meta holds kp, kd,
+    action_scale, default_joint_pos, residual, ref_vel, history, block_dim, obs_dim."""
+
+    def __init__(self, args: Args, model: mujoco.MjModel):
+        if (args.ckpt is None) == (args.onnx is None):
+            raise SystemExit("error: give exactly one of --ckpt or --onnx")
+        torch.set_num_threads(max(1, args.threads))  # inference thread pinning (and no inter-op pool: __main__)
+        if args.ckpt:
+            self._load_ckpt(args.ckpt)
+        else:
+            self._load_onnx(args.onnx, args.threads)
+        m = self.meta
+        names = list(m["joint_names"])
+        model_names = [model.joint(j).name for j in range(1, model.njnt)]
+        if names != JOINT_NAMES or model_names != JOINT_NAMES:
+            raise SystemExit(f"error: {args.ckpt or args.onnx}: joint_names differ from the model's")
+        if abs(float(m["physics_dt"]) - PHYSICS_DT) > 1e-9 or abs(float(m["control_dt"]) - CONTROL_DT) > 1e-9:
+            raise SystemExit(f"error: {args.ckpt or args.onnx}: physics_dt/control_dt differ from 0.005/0.02")
+        for k in ("kp", "kd", "action_scale", "default_joint_pos"):
+            m[k] = np.asarray(m[k], np.float32)
+            if m[k].shape != (NUM_JOINTS,):
+                raise SystemExit(f"error: {args.ckpt or args.onnx}: {k} must have 29 values")
+        expect = m["block_dim"] * (1 + m["history"])
+        if m["obs_dim"] != expect or m["block_dim"] != (64 if m["ref_vel"] else 35) + 93:
+            raise SystemExit(f"error: {args.ckpt or args.onnx}: observation layout {m['obs_dim']} is not ours")
+
+    def _load_ckpt(self, path: str):
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception:  # our own file with non-tensor extras
+            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        if not isinstance(ckpt, dict) or ckpt.get("format") != "yahmp-1":
+            raise SystemExit(f"error: {path}: not a yahmp-1 checkpoint")
+        meta = dict(ckpt["meta"])
+        self.actor = Actor(meta["block_dim"], meta["history"])
+        self.actor.load_state_dict(ckpt["actor"])
+        self.actor.eval()
+        self.meta = meta
+        self.engine = "torch"
+
+    def _load_onnx(self, path: str, threads: int):
+        import onnx
+        import onnxruntime as ort
+        md = {p.key: p.value for p in onnx.load(path, load_external_data=False).metadata_props}
+
+        def floats(*keys):
+            for k in keys:
+                if k in md:
+                    return [float(v) for v in md[k].replace("[", "").replace("]", "").split(",")]
+            raise SystemExit(f"error: {path}: metadata lacks {keys[0]}")
+        if "yahmp_meta" in md:  # our --export-onnx may carry the SPEC meta as JSON
+            meta = json.loads(md["yahmp_meta"])
+        else:
+            layout = json.loads(md.get("observation_terms_layout", md.get("obs_layout", "{}")))
+            if isinstance(layout, list):
+                layout = {t["name"]: t["slice"] for t in layout}
+            if "command" not in layout or "actions" not in layout:
+                raise SystemExit(f"error: {path}: metadata lacks the observation layout")
+            block = int(layout["actions"][1])
+            hist = layout.get("history", [block, block])
+            semantics = md.get("action_semantics", "residual_joint_position")
+            meta = {"joint_names": md["joint_names"].split(","), "kp": floats("joint_stiffness", "kp"),
+                    "kd": floats("joint_damping", "kd"), "action_scale": floats("action_scale"),
+                    "default_joint_pos": floats("default_joint_pos"),
+                    "residual": semantics.startswith("residual") if "residual" not in md
+                    else md["residual"].lower() in ("1", "true"),
+                    "ref_vel": int(layout["command"][1] - layout["command"][0]) == 64,
+                    "history": int(md["history_length"]) if "history_length" in md
+                    else (int(hist[1]) - int(hist[0])) // block, "block_dim": block,
+                    "obs_dim": int(md.get("observation_dim", hist[1])),
+                    "physics_dt": float(md.get("physics_dt", PHYSICS_DT)),
+                    "control_dt": float(md.get("control_dt", CONTROL_DT))}
+            if float(md.get("action_offset", "0") or 0) != 0:
+                raise SystemExit(f"error: {path}: non-zero action_offset is not supported")
+        so = ort.SessionOptions()
+        so.intra_op_num_threads, so.inter_op_num_threads = max(1, threads), 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        self.sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        self.input_name = self.sess.get_inputs()[0].name
+        self.meta = meta
+        self.engine = "onnxruntime"
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        if self.engine == "torch":
+            with torch.inference_mode():
+                return self.actor(torch.from_numpy(obs)[None])[0].numpy()
+        return self.sess.run(None, {self.input_name: obs[None]})[0][0]
+
+
+# ======================================================================================================
+# MOTIONS: SPEC clip format, library paths, back-to-back playback with blends, end behaviour
+# ======================================================================================================
+def expand_library(paths) -> list[Path]:
+    """A .npz file, a directory (recursive *.npz, sorted), a .txt list (one path per line relative to the list's
+    folder, '#' comments) or a glob -> list of .npz paths (order kept)."""
+    import glob
+    out = []
+    for p in paths:
+        p = Path(p)
+        if p.suffix == ".txt" and p.is_file():
+            for line in p.read_text().splitlines():
+                line = line.split("#", 1)[0].strip()
+                if line:
+                    out += expand_library([str((p.parent / line) if not Path(line).is_absolute() else line)])
+        elif p.is_dir():
+            out += sorted(p.rglob("*.npz"))
+        elif p.is_file():
+            out.append(p)
+        else:
+            hits = sorted(glob.glob(str(p), recursive=True))
+            if not hits:
+                raise SystemExit(f"error: {p}: no such motion file")
+            out += [Path(h) for h in hits]
+    return out
+
+
+def load_clip(path: Path, model: mujoco.MjModel) -> dict:
+    """One SPEC clip -> dict of the pelvis and joint arrays the command needs (checked against the model)."""
+    try:
+        d = np.load(path, allow_pickle=False)
+        keys = ["fps", "joint_names", "body_names", "joint_pos", "joint_vel", "body_pos_w", "body_quat_w",
+                "body_lin_vel_w", "body_ang_vel_w"]
+        missing = [k for k in keys if k not in d]
+    except Exception as e:
+        raise SystemExit(f"error: {path}: cannot read ({e})")
+    if missing:
+        raise SystemExit(f"error: {path}: missing keys {missing}")
+    body_names = [model.body(b).name for b in range(1, model.nbody)]
+    if [str(s) for s in d["joint_names"]] != JOINT_NAMES:
+        raise SystemExit(f"error: {path}: joint_names differ from the model's")
+    if [str(s) for s in d["body_names"]] != body_names:
+        raise SystemExit(f"error: {path}: body_names differ from the model's")
+    if abs(float(d["fps"]) - 50.0) > 1e-6:
+        raise SystemExit(f"error: {path}: fps is {float(d['fps'])}, expected 50")
+    clip = {"joint_pos": d["joint_pos"], "joint_vel": d["joint_vel"], "root_pos": d["body_pos_w"][:, 0],
+            "root_quat": d["body_quat_w"][:, 0], "root_lin_vel_w": d["body_lin_vel_w"][:, 0],
+            "root_ang_vel_w": d["body_ang_vel_w"][:, 0]}
+    clip = {k: np.asarray(v, np.float64) for k, v in clip.items()}
+    if len(clip["joint_pos"]) < 1 or not all(np.isfinite(v).all() for v in clip.values()):
+        raise SystemExit(f"error: {path}: empty clip or non-finite values")
+    clip["name"] = path.name
+    return clip
+
+
+def align_clip(clip: dict, to_frame: Optional[dict]) -> dict:
+    """Rotate (about z) and shift (xy) a clip so its first pelvis pose has the heading and xy of `to_frame`
+    (continuity of the world pose for the ghost and the log; the command itself is heading/xy invariant)."""
+    if to_frame is None:
+        return clip
+    dyaw = quat_yaw(to_frame["root_quat"]) - quat_yaw(clip["root_quat"][0])
+    rz, qz = quat_to_mat(yaw_quat(dyaw)), yaw_quat(dyaw)
+    out = dict(clip)
+    p = clip["root_pos"] - np.r_[clip["root_pos"][0, :2], 0.0]
+    out["root_pos"] = p @ rz.T + np.r_[to_frame["root_pos"][:2], 0.0]
+    out["root_quat"] = quat_mul(np.broadcast_to(qz, clip["root_quat"].shape), clip["root_quat"])
+    out["root_lin_vel_w"] = clip["root_lin_vel_w"] @ rz.T
+    out["root_ang_vel_w"] = clip["root_ang_vel_w"] @ rz.T
+    return out
+
+
+def blend_frames(a: dict, b: dict, n: int) -> dict:
+    """n frames strictly between frames a and b: smoothstep lerp of joints and pelvis position, slerp of the pelvis
+    orientation; velocities by central differences over [a, blend, b] (angular velocity in the world frame)."""
+    s = np.arange(1, n + 1) / (n + 1)
+    w = s * s * (3 - 2 * s)
+    jp = a["joint_pos"] + w[:, None] * (b["joint_pos"] - a["joint_pos"])
+    rp = a["root_pos"] + w[:, None] * (b["root_pos"] - a["root_pos"])
+    rq = np.stack([quat_slerp(a["root_quat"], b["root_quat"], wi) for wi in w])
+    jp_all, rp_all = np.vstack([a["joint_pos"], jp, b["joint_pos"]]), np.vstack([a["root_pos"], rp, b["root_pos"]])
+    rq_all = np.vstack([a["root_quat"], rq, b["root_quat"]])
+    jv = np.gradient(jp_all, CONTROL_DT, axis=0)[1:-1]
+    lv = np.gradient(rp_all, CONTROL_DT, axis=0)[1:-1]
+    av = quat_to_rotvec(quat_mul(rq_all[2:], quat_conj(rq_all[:-2]))) / (2 * CONTROL_DT)
+    return {"joint_pos": jp, "joint_vel": jv, "root_pos": rp, "root_quat": rq, "root_lin_vel_w": lv,
+            "root_ang_vel_w": av}
+
+
+FRAME_KEYS = ["joint_pos", "joint_vel", "root_pos", "root_quat", "root_lin_vel_w", "root_ang_vel_w"]
+
+
+class ReferencePlayer:
+    """Plays clips back to back at 50 Hz (blend of --blend-s between clips, --loop), then the end segment:
+    'hold' = the last frame with zero velocities, 'default' = a blend to the default pose (level pelvis), held."""
+
+    def __init__(self, clips: list[dict], *, loop: bool, blend_s: float, end: str, wrist_zero: bool,
+                 q_nom: np.ndarray = DEFAULT_JOINT_POS):
+        self.clips, self.loop, self.end, self.q_nom = clips, loop, end, np.asarray(q_nom, np.float64)
+        self.n_blend = max(0, int(round(blend_s / CONTROL_DT)))
+        self.wrist_zero = wrist_zero
+        self.next_clip = 1
+        self.seg = self._prep(clips[0])
+        self.i = 0
+        self.finished = False  # True once the end segment plays
+        self.clip_name = clips[0]["name"]
+
+    def _prep(self, clip: dict) -> dict:
+        clip = {k: clip[k] for k in FRAME_KEYS}
+        if self.wrist_zero:
+            clip["joint_pos"] = clip["joint_pos"].copy(); clip["joint_pos"][:, WRIST_IDS] = 0.0
+            clip["joint_vel"] = clip["joint_vel"].copy(); clip["joint_vel"][:, WRIST_IDS] = 0.0
+        return clip
+
+    def _at(self, seg: dict, i: int) -> dict:
+        return {k: seg[k][i] for k in FRAME_KEYS}
+
+    def frame(self) -> dict:
+        return self._at(self.seg, self.i)
+
+    def first_frame(self) -> dict:
+        return self._at(self._prep(self.clips[0]), 0)
+
+    def advance(self):
+        if self.i + 1 < len(self.seg["joint_pos"]):
+            self.i += 1
+            return
+        if self.finished:
+            return
+        last = self.frame()
+        if self.next_clip < len(self.clips) or self.loop:
+            clip = self.clips[self.next_clip % len(self.clips)]
+            self.next_clip += 1
+            nxt = align_clip(self._prep(clip), last)
+            mid = blend_frames(last, self._at(nxt, 0), self.n_blend)
+            self.seg = {k: np.concatenate([mid[k], nxt[k]]) for k in FRAME_KEYS}
+            self.clip_name = clip["name"]
+        else:
+            final = dict(last)
+            if self.end == "default":
+                final["joint_pos"] = self.q_nom.copy()
+                final["root_quat"] = yaw_quat(quat_yaw(last["root_quat"]))
+            for k in ("joint_vel", "root_lin_vel_w", "root_ang_vel_w"):
+                final[k] = np.zeros_like(last[k])
+            mid = blend_frames(last, final, self.n_blend) if self.end == "default" else \
+                {k: np.zeros((0,) + np.shape(last[k])) for k in FRAME_KEYS}
+            self.seg = {k: np.concatenate([mid[k], np.asarray(final[k])[None]]) for k in FRAME_KEYS}
+            self.finished, self.clip_name = True, f"end:{self.end}"
+        self.i = 0
+
+
+# ======================================================================================================
+# UNITREE LowCmd: C layout, CRC32, wireless remote
+# ======================================================================================================
+def _crc_table() -> list[int]:
+    table = []
+    for i in range(256):
+        c = i << 24
+        for _ in range(8):
+            c = ((c << 1) ^ 0x04C11DB7) if c & 0x80000000 else (c << 1)
+            c &= 0xFFFFFFFF
+        table.append(c)
+    return table
+
+
+CRC_TABLE = _crc_table()
+
+
+def crc32_mpeg2(data: bytes, crc: int = 0xFFFFFFFF) -> int:
+    """CRC-32/MPEG-2: poly 0x04C11DB7, init 0xFFFFFFFF, MSB first, no reflection, no final xor."""
+    t = CRC_TABLE
+    for b in data:
+        crc = ((crc << 8) & 0xFFFFFFFF) ^ t[(crc >> 24) ^ b]
+    return crc
+
+
+def crc32_core(words: np.ndarray) -> int:
+    """Unitree's crc32_core(uint32_t *ptr, len): the 32-bit words fed MSB first = CRC-32/MPEG-2 over the words'
+    big-endian bytes."""
+    return crc32_mpeg2(np.asarray(words, dtype="<u4").astype(">u4").tobytes())
+
+
+MOTOR_CMD_DTYPE = np.dtype({"names": ["mode", "q", "dq", "tau", "kp", "kd", "reserve"],
+                            "formats": ["u1", "<f4", "<f4", "<f4", "<f4", "<f4", "<u4"],
+                            "offsets": [0, 4, 8, 12, 16, 20, 24], "itemsize": 28})
+LOW_CMD_DTYPE = np.dtype({"names": ["mode_pr", "mode_machine", "motor_cmd", "reserve", "crc"],
+                          "formats": ["u1", "u1", (MOTOR_CMD_DTYPE, (NUM_MOTORS,)), ("<u4", (4,)), "<u4"],
+                          "offsets": [0, 1, 4, 984, 1000], "itemsize": 1004})
+
+
+def pack_lowcmd(mode_pr: int, mode_machine: int, mode, q, dq, tau, kp, kd, reserve=(0, 0, 0, 0),
+                motor_reserve=None) -> bytes:
+    """The 1004-byte little-endian C struct of unitree_hg LowCmd (padding zero) with its crc filled:
+    crc32_core over the first 250 words (everything but the crc)."""
+    raw = np.zeros((), LOW_CMD_DTYPE)
+    raw["mode_pr"], raw["mode_machine"] = mode_pr, mode_machine
+    mc = raw["motor_cmd"]
+    mc["mode"], mc["q"], mc["dq"], mc["tau"], mc["kp"], mc["kd"] = mode, q, dq, tau, kp, kd
+    if motor_reserve is not None:
+        mc["reserve"] = motor_reserve
+    raw["reserve"] = reserve
+    buf = bytearray(raw.tobytes())
+    crc = crc32_core(np.frombuffer(bytes(buf[:1000]), "<u4"))
+    buf[1000:1004] = crc.to_bytes(4, "little")
+    return bytes(buf)
+
+
+def lowcmd_crc(cmd: dict) -> int:
+    """crc of a command dict (35-long arrays mode, q, dq, tau, kp, kd; mode_pr, mode_machine)."""
+    b = pack_lowcmd(cmd["mode_pr"], cmd["mode_machine"], cmd["mode"], cmd["q"], cmd["dq"], cmd["tau"], cmd["kp"],
+                    cmd["kd"], cmd.get("reserve", (0, 0, 0, 0)), cmd.get("motor_reserve"))
+    return int.from_bytes(b[1000:1004], "little")
+
+
+REMOTE_BUTTONS = ["R1", "L1", "start", "select", "R2", "L2", "F1", "F2", "A", "B", "X", "Y",
+                  "up", "right", "down", "left"]  # bit order of the 16-bit key field (unitree gamepad.hpp)
+
+
+def remote_buttons(remote) -> set[str]:
+    """wireless_remote[40] (head[2], uint16 keys little-endian, floats lx, rx, ry, L2, ly) -> set of pressed names."""
+    r = bytes(bytearray(np.asarray(remote, np.uint8).tobytes())) if remote is not None else b""
+    if len(r) < 4:
+        return set()
+    keys = r[2] | (r[3] << 8)
+    return {n for i, n in enumerate(REMOTE_BUTTONS) if keys >> i & 1}
+
+
+def parse_combo(s: str) -> frozenset:
+    names = frozenset(p.strip() for p in s.split("+") if p.strip())
+    bad = names - set(REMOTE_BUTTONS)
+    if bad or not names:
+        raise SystemExit(f"error: unknown remote button(s) {sorted(bad) or s!r}; known: {REMOTE_BUTTONS}")
+    return names
+
+
+# ======================================================================================================
+# CONTROLLER: the state machine of issue 6 (pure logic: state dict in, command dict out)
+# ======================================================================================================
+class Controller:
+    """tick(state, now) -> command dict (29 joints: q, dq, kp, kd, tau; mode_pr, mode_machine) or None.
+
+    state: None or a LowState dict (t = receive time, quat, gyro, q, dq, tau_est, mode_machine, remote)."""
+
+    def __init__(self, args: Args, policy: Policy, player: ReferencePlayer, joint_range: np.ndarray):
+        self.args, self.policy, self.player = args, policy, player
+        m = policy.meta
+        self.kp, self.kd, self.alpha = m["kp"], m["kd"], m["action_scale"]
+        self.q_nom, self.residual, self.ref_vel, self.history_len = \
+            m["default_joint_pos"], bool(m["residual"]), bool(m["ref_vel"]), int(m["history"])
+        self.lo, self.hi = joint_range[:, 0].astype(np.float32), joint_range[:, 1].astype(np.float32)
+        self.start_combo, self.estop_combo = parse_combo(args.start), parse_combo(args.estop)
+        self.end_hold_s = args.end_hold_s if args.end_hold_s is not None else (2.0 if args.autostart else math.inf)
+        self.mode, self.t_enter, self.reason, self.t_wait = "wait", 0.0, "", None
+        self.events: list[dict] = []
+        self.keyboard_start = threading.Event()
+        self.stop_request: Optional[str] = None  # set from a signal handler
+        self.prev_buttons: set[str] = set()
+        self.q0 = self.q1 = None
+        self.history, self.last_action = None, np.zeros(NUM_JOINTS, np.float32)
+        self.compute_s: list[float] = []
+        self.policy_steps, self.t_policy = 0, None
+        self.last = {}  # latest obs, action, target, ref frame (for the log)
+        first = player.first_frame()
+        self.q1 = np.clip(np.asarray(first["joint_pos"], np.float32), self.lo, self.hi)
+
+    # --- helpers --------------------------------------------------------------------------------------
+    def _enter(self, mode: str, now: float, reason: str = ""):
+        self.mode, self.t_enter, self.reason = mode, now, reason
+        self.events.append({"t": now, "state": mode, "reason": reason})
+        print(f"[deploy] t={now:9.3f}  -> {mode}" + (f"  ({reason})" if reason else ""), flush=True)
+
+    def fault(self, now: float, reason: str):
+        if self.mode != "damping":
+            self._enter("damping", now, reason)
+
+    def _cmd(self, st: dict, q, kp, kd) -> dict:
+        return {"mode_pr": 0, "mode_machine": int(st["mode_machine"]) if st else 0,
+                "q": np.asarray(q, np.float32), "dq": np.zeros(NUM_JOINTS, np.float32),
+                "tau": np.zeros(NUM_JOINTS, np.float32), "kp": np.asarray(kp, np.float32),
+                "kd": np.asarray(kd, np.float32)}
+
+    def damping_cmd(self, st: Optional[dict]) -> dict:
+        q = np.nan_to_num(np.asarray(st["q"], np.float32)) if st is not None else np.zeros(NUM_JOINTS)  # kp 0 anyway
+        kd = self.kd if self.args.damping_kd is None else np.full(NUM_JOINTS, self.args.damping_kd)
+        return self._cmd(st, q, np.zeros(NUM_JOINTS), kd)
+
+    def tilt(self, st: dict) -> float:
+        return math.degrees(math.acos(float(np.clip(quat_to_mat(np.asarray(st["quat"], np.float64))[2, 2], -1, 1))))
+
+    # --- one control tick -------------------------------------------------------------------------------
+    def tick(self, st: Optional[dict], now: float) -> Optional[dict]:
+        a = self.args
+        fresh = st is not None and now - st["t"] <= a.stale_ms / 1000.0
+        if self.stop_request and self.mode not in ("damping",):
+            self.fault(now, self.stop_request)
+        if self.mode == "wait":
+            if self.t_wait is None:
+                self.t_wait = now
+            if not fresh:
+                if a.wait_timeout_s is not None and now - self.t_wait > a.wait_timeout_s:
+                    self._enter("damping", now, "no /lowstate")
+                return None  # nothing is sent before the robot has been heard
+            self._enter("damp_init", now, "fresh /lowstate")
+        if self.mode == "damping":
+            return self.damping_cmd(st) if st is not None else None  # never command a robot not heard from
+        # ---- safety checks (every active state) ----
+        if not fresh:
+            age = (now - st["t"]) * 1000 if st is not None else math.inf
+            self.fault(now, f"/lowstate stale ({age:.0f} ms)")
+            return self.damping_cmd(st)
+        buttons = remote_buttons(st.get("remote"))
+        if self.estop_combo <= buttons:
+            self.fault(now, "e-stop button")
+            return self.damping_cmd(st)
+        if self.tilt(st) > a.max_tilt_deg:
+            self.fault(now, f"pelvis tilt {self.tilt(st):.0f} deg")
+            return self.damping_cmd(st)
+        if not (np.isfinite(st["q"]).all() and np.isfinite(st["dq"]).all() and np.isfinite(st["quat"]).all()):
+            self.fault(now, "non-finite robot state")
+            return self.damping_cmd(st)
+        pressed = self.start_combo <= buttons and not self.start_combo <= self.prev_buttons
+        self.prev_buttons = buttons
+        # ---- states ----
+        if self.mode == "damp_init":
+            if now - self.t_enter < a.pre_damping_s:
+                return self.damping_cmd(st)
+            self.q0 = np.asarray(st["q"], np.float32).copy()
+            self._enter("approach", now, f"{a.approach_s:.1f} s to the first reference frame")
+        if self.mode == "approach":
+            s = min(1.0, (now - self.t_enter) / max(a.approach_s, 1e-6))
+            w = s * s * (3 - 2 * s)
+            target = self.q0 + w * (self.q1 - self.q0)
+            if s >= 1.0:
+                self._enter("hold", now, "press " + "+".join(sorted(self.start_combo)) + " or Enter to start"
+                            if not a.autostart else "autostart")
+            else:
+                return self._checked(st, now, target)
+        if self.mode == "hold":
+            if a.autostart or pressed or self.keyboard_start.is_set():
+                self._enter("policy", now, self.player.clip_name)
+                self.t_policy = now
+            else:
+                return self._checked(st, now, self.q1)
+        # policy / end: the policy runs at every tick
+        if self.mode == "policy" and (self.player.finished or (a.duration is not None and
+                                                                now - self.t_policy >= a.duration - 1e-9)):
+            if self.player.finished:
+                self._enter("end", now, f"end of the motion list: {a.end}")
+            else:
+                self.fault(now, "--duration reached")
+                return self.damping_cmd(st)
+        if self.mode == "end" and now - self.t_enter >= self.end_hold_s - 1e-9:
+            self.fault(now, "end hold done")
+            return self.damping_cmd(st)
+        target = self.policy_step(st, now)
+        if target is None:
+            return self.damping_cmd(st)
+        return self._checked(st, now, target)
+
+    def policy_step(self, st: dict, now: float) -> Optional[np.ndarray]:
+        """Observation (eqs. 1-3) -> action -> joint target (eqs. 4-6); advances the reference by one frame."""
+        ref = self.player.frame()
+        t0 = time.perf_counter()
+        obs, new_hist = build_observation(st, ref, self.last_action, self.history, q_nom=self.q_nom,
+                                          ref_vel=self.ref_vel, history_len=self.history_len)
+        action = self.policy(obs) if np.isfinite(obs).all() else None
+        self.compute_s.append(time.perf_counter() - t0)
+        if action is None or not np.isfinite(action).all():
+            self.fault(now, "non-finite " + ("observation" if action is None else "action"))
+            return None
+        self.history, self.last_action = new_hist, np.asarray(action, np.float32)
+        base = np.asarray(ref["joint_pos"], np.float32) if self.residual else self.q_nom
+        target = base + self.alpha * self.last_action
+        self.last = {"ref": ref, "action": self.last_action}
+        self.policy_steps += 1
+        self.player.advance()
+        return target
+
+    def _checked(self, st: dict, now: float, target: np.ndarray) -> dict:
+        """Joint limit check (beyond --limit-margin: damping), clip to the limits, command with the profile gains."""
+        m = self.args.limit_margin
+        if not np.isfinite(target).all() or (target < self.lo - m).any() or (target > self.hi + m).any():
+            bad = int(np.argmax(np.maximum(self.lo - target, target - self.hi))) if np.isfinite(target).all() else -1
+            self.fault(now, "joint target outside the limits" + (f" ({JOINT_NAMES[bad]} "
+                                                                 f"{float(target[bad]):+.2f})" if bad >= 0 else ""))
+            return self.damping_cmd(st)
+        return self._cmd(st, np.clip(target, self.lo, self.hi), self.kp, self.kd)
+
+
+# ======================================================================================================
+# SIMULATED ROBOT (C MuJoCo at 0.005 s): LowCmd in, LowState out
+# ======================================================================================================
+class SimRobot:
+    """The G1 scene driven like the real motor drivers. explicit: every physics step
+    tau = clip(kp (q* - q) + kd (dq* - dq) + tau_ff, +-effort) on 'motor' actuators (gain 1, no bias: the
+    position actuators of the model are turned into torque actuators, forcerange = effort limit); implicit: the
+    position actuators carry the command's kp/kd (gainprm = kp, biasprm = (0, -kp, -kd), implicitfast as in
+    training) plus kd dq* + tau_ff as a generalized force. An elastic band (gravity compensation + 6-DoF spring)
+    stands in for the gantry until release_band()."""
+
+    def __init__(self, scene: str, pd: str = "explicit", root_pos=(0.0, 0.0, 0.793), root_quat=(1.0, 0, 0, 0),
+                 q=DEFAULT_JOINT_POS, band: bool = True, mode_machine: int = 5):
+        self.model = mujoco.MjModel.from_xml_path(scene)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.pd = pd
+        self.effort = m.actuator_forcerange[:, 1].copy()
+        if pd == "explicit":
+            m.actuator_gainprm[:, 0] = 1.0
+            m.actuator_biasprm[:, :3] = 0.0
+            m.actuator_ctrllimited[:] = 0
+        self.data.qpos[:3], self.data.qpos[3:7], self.data.qpos[7:] = root_pos, root_quat, q
+        mujoco.mj_forward(m, self.data)
+        self.anchor_pos, self.anchor_quat = np.array(root_pos, float), np.array(root_quat, float)
+        self.band = band
+        self.mass = float(m.body_subtreemass[1])
+        self.cmd = {"q": np.zeros(NUM_MOTORS), "dq": np.zeros(NUM_MOTORS), "tau": np.zeros(NUM_MOTORS),
+                    "kp": np.zeros(NUM_MOTORS), "kd": np.zeros(NUM_MOTORS), "mode": np.zeros(NUM_MOTORS)}
+        self.tau = np.zeros(NUM_JOINTS)
+        self.mode_machine = mode_machine
+        self.tick = 0
+        self.acc_adr = m.sensor("imu_lin_acc").adr[0]
+        self.remote = np.zeros(40, np.uint8)
+
+    def release_band(self):
+        self.band = False
+        self.data.xfrc_applied[1] = 0.0
+
+    def apply_command(self, cmd: dict):
+        """Latch a command (29 or 35 long arrays); motors with mode 0 are disabled (no torque)."""
+        for k in ("q", "dq", "tau", "kp", "kd"):
+            self.cmd[k][: len(cmd[k])] = cmd[k]
+        self.cmd["mode"][:NUM_JOINTS] = cmd.get("mode", np.ones(NUM_MOTORS))[:NUM_JOINTS]
+
+    def physics_step(self):
+        m, d, c = self.model, self.data, self.cmd
+        on = c["mode"][:NUM_JOINTS] > 0
+        q, dq = d.qpos[7:], d.qvel[6:]
+        kp, kd = c["kp"][:NUM_JOINTS] * on, c["kd"][:NUM_JOINTS] * on
+        qs, dqs, tff = c["q"][:NUM_JOINTS], c["dq"][:NUM_JOINTS], c["tau"][:NUM_JOINTS] * on
+        if self.pd == "explicit":
+            self.tau = np.clip(kp * (qs - q) + kd * (dqs - dq) + tff, -self.effort, self.effort)
+            d.ctrl[:] = self.tau
+        else:
+            m.actuator_gainprm[:, 0] = kp
+            m.actuator_biasprm[:, 1], m.actuator_biasprm[:, 2] = -kp, -kd
+            d.ctrl[:] = qs
+            d.qfrc_applied[6:] = kd * dqs + tff
+        if self.band:
+            rot_err = quat_to_rotvec(quat_mul(self.anchor_quat, quat_conj(d.qpos[3:7])))
+            w_world = quat_to_mat(d.qpos[3:7]) @ d.qvel[3:6]
+            d.xfrc_applied[1, :3] = np.r_[0, 0, self.mass * 9.81] + 3000 * (self.anchor_pos - d.qpos[:3]) \
+                - 300 * d.qvel[:3]
+            d.xfrc_applied[1, 3:] = 200 * rot_err - 1.0 * w_world  # explicit: kd dt / I_pelvis must stay < 1
+        mujoco.mj_step(m, d)
+        if self.pd == "implicit":
+            self.tau = d.actuator_force.copy() + d.qfrc_applied[6:]
+        self.tick += 1
+
+    def low_state(self, t: float) -> dict:
+        d = self.data
+        return {"t": t, "quat": d.qpos[3:7].astype(np.float32), "gyro": d.qvel[3:6].astype(np.float32),
+                "acc": d.sensordata[self.acc_adr:self.acc_adr + 3].astype(np.float32),
+                "q": d.qpos[7:].astype(np.float32), "dq": d.qvel[6:].astype(np.float32),
+                "tau_est": self.tau.astype(np.float32), "mode_machine": self.mode_machine,
+                "remote": self.remote, "tick": self.tick}
+
+
+# ======================================================================================================
+# ROS 2 (rclpy + unitree_hg, imported lazily): the robot side of the deploy node, and the simulated robot node
+# ======================================================================================================
+def _ros_imports():
+    try:
+        import rclpy
+        from rclpy.qos import QoSProfile, ReliabilityPolicy, HistoryPolicy
+        from unitree_hg.msg import LowCmd, LowState
+    except ImportError as e:
+        raise SystemExit(f"error: ROS 2 mode needs rclpy and the unitree_hg messages ({e}); source ROS 2 and the "
+                         "unitree_ros2 workspace, or build the venv of ros2/setup_unitree_hg.sh; or use --sim")
+    return rclpy, QoSProfile, ReliabilityPolicy, HistoryPolicy, LowCmd, LowState
+
+
+def lowcmd_msg_to_dict(msg) -> dict:
+    mc = msg.motor_cmd
+    return {"mode_pr": msg.mode_pr, "mode_machine": msg.mode_machine,
+            "mode": np.array([m.mode for m in mc]), "q": np.array([m.q for m in mc], np.float32),
+            "dq": np.array([m.dq for m in mc], np.float32), "tau": np.array([m.tau for m in mc], np.float32),
+            "kp": np.array([m.kp for m in mc], np.float32), "kd": np.array([m.kd for m in mc], np.float32),
+            "reserve": np.array(msg.reserve, np.uint32), "motor_reserve": np.array([m.reserve for m in mc]),
+            "crc": msg.crc}
+
+
+class RosRobot:
+    """Deploy side: latest /lowstate (stored raw in the callback, converted at read time), /lowcmd publisher."""
+
+    def __init__(self, args: Args):
+        rclpy, QoSProfile, Rel, Hist, self.LowCmd, LowState = _ros_imports()
+        self.rclpy = rclpy
+        rclpy.init()
+        self.node = rclpy.create_node("yahmp_deploy")
+        best_effort = QoSProfile(depth=1, reliability=Rel.BEST_EFFORT, history=Hist.KEEP_LAST)
+        self.sub = self.node.create_subscription(LowState, args.lowstate_topic, self._on_state, best_effort)
+        self.pub = self.node.create_publisher(self.LowCmd, args.lowcmd_topic, 1)
+        self._latest = None
+        self._lock = threading.Lock()
+        self.n_states = 0
+        self.executor = rclpy.executors.SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self):
+        try:
+            self.executor.spin()
+        except Exception:
+            pass
+
+    def _on_state(self, msg):
+        t = time.monotonic()
+        with self._lock:
+            self._latest = (t, msg)
+            self.n_states += 1
+
+    def last_state_time(self) -> float:
+        with self._lock:
+            return self._latest[0] if self._latest is not None else -math.inf
+
+    def read(self) -> Optional[dict]:
+        with self._lock:
+            latest = self._latest
+        if latest is None:
+            return None
+        t, msg = latest
+        ms = msg.motor_state[:NUM_JOINTS]
+        return {"t": t, "quat": np.array(msg.imu_state.quaternion, np.float32),
+                "gyro": np.array(msg.imu_state.gyroscope, np.float32),
+                "q": np.array([m.q for m in ms], np.float32), "dq": np.array([m.dq for m in ms], np.float32),
+                "tau_est": np.array([m.tau_est for m in ms], np.float32), "mode_machine": msg.mode_machine,
+                "remote": np.array(msg.wireless_remote, np.uint8), "tick": msg.tick}
+
+    def write(self, cmd: dict):
+        mode = np.zeros(NUM_MOTORS, np.uint8); mode[:NUM_JOINTS] = 1
+        full = {"mode_pr": 0, "mode_machine": cmd["mode_machine"], "mode": mode}
+        for k in ("q", "dq", "tau", "kp", "kd"):
+            v = np.zeros(NUM_MOTORS, np.float32); v[:NUM_JOINTS] = cmd[k]; full[k] = v
+        msg = self.LowCmd()
+        msg.mode_pr, msg.mode_machine = 0, int(cmd["mode_machine"])
+        for i, mc in enumerate(msg.motor_cmd):
+            mc.mode, mc.q, mc.dq = int(mode[i]), float(full["q"][i]), float(full["dq"][i])
+            mc.tau, mc.kp, mc.kd = float(full["tau"][i]), float(full["kp"][i]), float(full["kd"][i])
+        msg.crc = lowcmd_crc(full)
+        self.pub.publish(msg)
+
+    def close(self):
+        try:
+            self.executor.shutdown(timeout_sec=0.5)
+            self.node.destroy_node()
+            self.rclpy.try_shutdown()
+        except Exception:
+            pass
+
+
+def run_sim_robot_node(args: Args, anchor: Optional[dict]):
+    """--sim-robot-node: the MuJoCo G1 as a ROS 2 node. Every 5 ms (monotonic clock): apply the latest LowCmd whose
+    CRC is right (like the robot, a bad CRC is ignored), step, publish LowState (IMU quaternion w,x,y,z and gyro of
+    the pelvis IMU, accelerometer, rpy, motor q/dq/tau_est for 0..28, mode_machine, tick in ms)."""
+    rclpy, QoSProfile, Rel, Hist, LowCmd, LowState = _ros_imports()
+    root_pos = anchor["root_pos"] if anchor else (0.0, 0.0, 0.793)
+    root_quat = anchor["root_quat"] if anchor else (1.0, 0.0, 0.0, 0.0)
+    sim = SimRobot(args.scene, args.sim_pd, root_pos, root_quat, DEFAULT_JOINT_POS, band=args.sim_band)
+    rclpy.init()
+    node = rclpy.create_node("yahmp_sim_robot")
+    pub = node.create_publisher(LowState, args.lowstate_topic, 1)
+    rec = {"t": [], "crc_ok": [], "mode_pr": [], "mode_machine": [], "mode": [], "kp": [], "kd": [], "q": [],
+           "dq": [], "tau": []}
+    lock = threading.Lock()
+    latest = {}
+
+    def on_cmd(msg):
+        t = time.monotonic()
+        c = lowcmd_msg_to_dict(msg)
+        ok = lowcmd_crc(c) == c["crc"]
+        with lock:
+            for k in ("mode_pr", "mode_machine", "mode", "kp", "kd", "q", "dq", "tau"):
+                rec[k].append(c[k])
+            rec["t"].append(t); rec["crc_ok"].append(ok)
+            if ok:
+                latest["cmd"] = c
+                latest.setdefault("t_first", t)
+    node.create_subscription(LowCmd, args.lowcmd_topic, on_cmd,
+                             QoSProfile(depth=1, reliability=Rel.BEST_EFFORT, history=Hist.KEEP_LAST))
+    ex = rclpy.executors.SingleThreadedExecutor()
+    ex.add_node(node)
+    threading.Thread(target=ex.spin, daemon=True).start()
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"[sim-robot] publishing {args.lowstate_topic} every {PHYSICS_DT * 1000:.0f} ms, listening on "
+          f"{args.lowcmd_topic}", flush=True)
+    presses = []
+    for item in args.sim_remote:
+        combo, _, at = item.partition("@")
+        keys = sum(1 << REMOTE_BUTTONS.index(b) for b in parse_combo(combo))
+        presses.append((float(at), keys))
+    t0 = next_t = time.monotonic()
+    msg = LowState()
+    while not stop.is_set():
+        with lock:
+            cmd = latest.get("cmd")
+            t_first = latest.get("t_first")
+        if cmd is not None:
+            sim.apply_command(cmd)
+        if presses and t_first is not None:
+            t_rel = time.monotonic() - t_first
+            keys = sum(k for at, k in presses if at <= t_rel < at + 0.2)
+            sim.remote[2], sim.remote[3] = keys & 0xFF, keys >> 8
+            msg.wireless_remote = sim.remote
+        if sim.band and t_first is not None and args.sim_band_release_s >= 0 and \
+                time.monotonic() - t_first >= args.sim_band_release_s:
+            sim.release_band()
+            print("[sim-robot] band released", flush=True)
+        sim.physics_step()
+        st = sim.low_state(0.0)
+        msg.mode_machine, msg.tick = sim.mode_machine, int(sim.tick * PHYSICS_DT * 1000) & 0xFFFFFFFF
+        msg.imu_state.quaternion = st["quat"].tolist()
+        msg.imu_state.gyroscope = st["gyro"].tolist()
+        msg.imu_state.accelerometer = st["acc"].tolist()
+        w, x, y, z = st["quat"].astype(float)
+        msg.imu_state.rpy = [math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+                             math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x)))),
+                             math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))]
+        for i in range(NUM_JOINTS):
+            ms = msg.motor_state[i]
+            ms.mode, ms.q, ms.dq, ms.tau_est = 1, float(st["q"][i]), float(st["dq"][i]), float(st["tau_est"][i])
+        pub.publish(msg)
+        if args.sim_duration is not None and time.monotonic() - t0 >= args.sim_duration:
+            break
+        next_t += PHYSICS_DT
+        delay = next_t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        elif delay < -0.1:
+            next_t = time.monotonic()  # fell far behind: resynchronise instead of bursting
+    if args.sim_log:
+        with lock:
+            np.savez(args.sim_log, **{k: np.asarray(v) for k, v in rec.items()})
+    n = len(rec["t"])
+    print(f"[sim-robot] received {n} LowCmd, {n - int(np.sum(rec['crc_ok']))} with a bad CRC", flush=True)
+    ex.shutdown(timeout_sec=0.5)
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+# ======================================================================================================
+# VIEWER (--sim --viewer): the robot plus the reference as a transparent ghost
+# ======================================================================================================
+class Viewer:
+    def __init__(self, sim: SimRobot):
+        import mujoco.viewer
+        self.sim = sim
+        self.v = mujoco.viewer.launch_passive(sim.model, sim.data)
+        self.ghost = mujoco.MjData(sim.model)
+        self.opt, self.pert = mujoco.MjvOption(), mujoco.MjvPerturb()
+
+    def sync(self, ref: Optional[dict]):
+        if not self.v.is_running():
+            return False
+        with self.v.lock():
+            scn = self.v.user_scn
+            scn.ngeom = 0
+            if ref is not None:
+                self.ghost.qpos[:3], self.ghost.qpos[3:7] = ref["root_pos"], ref["root_quat"]
+                self.ghost.qpos[7:] = ref["joint_pos"]
+                mujoco.mj_kinematics(self.sim.model, self.ghost)
+                mujoco.mjv_addGeoms(self.sim.model, self.ghost, self.opt, self.pert, mujoco.mjtCatBit.mjCAT_DYNAMIC,
+                                    scn)
+                for i in range(scn.ngeom):
+                    scn.geoms[i].rgba[:] = (0.3, 0.7, 1.0, 0.3)
+        self.v.sync()
+        return True
+
+
+# ======================================================================================================
+# MAIN LOOP
+# ======================================================================================================
+def summarize(ctl: Controller, periods: list[float], overruns: int, ticks: int) -> dict:
+    c = np.asarray(ctl.compute_s) * 1000
+    p = np.asarray(periods) * 1000
+    s = {"policy_steps": ctl.policy_steps, "ticks": ticks, "overruns": overruns}
+    if len(c):
+        s.update(compute_ms_mean=float(c.mean()), compute_ms_p50=float(np.percentile(c, 50)),
+                 compute_ms_p99=float(np.percentile(c, 99)), compute_ms_max=float(c.max()),
+                 compute_ms_std=float(c.std()))
+    if len(p) > 1:
+        s.update(period_ms_mean=float(p.mean()), period_ms_std=float(p.std()),
+                 period_ms_max_dev=float(np.abs(p - CONTROL_DT * 1000).max()))
+    return s
+
+
+def main(args: Args, robot=None) -> dict:
+    """Run the control loop; returns the timing summary (also printed). `robot` (tests) replaces the ROS robot:
+    an object with read() -> state dict or None and write(cmd)."""
+    if args.cpus:
+        os.sched_setaffinity(0, set(args.cpus))
+    model = mujoco.MjModel.from_xml_path(args.scene)
+    if not args.motion:
+        raise SystemExit("error: give --motion (one or more clips)")
+    clips = [load_clip(p, model) for p in expand_library(args.motion)]
+    if not clips:
+        raise SystemExit("error: --motion matched no clip")
+    policy = Policy(args, model)
+    player = ReferencePlayer(clips, loop=args.loop, blend_s=args.blend_s, end=args.end,
+                             wrist_zero=args.wrist_ref == "zero", q_nom=policy.meta["default_joint_pos"])
+    ctl = Controller(args, policy, player, model.jnt_range[1:].copy())
+    print(f"[deploy] {policy.engine} policy, obs {policy.meta['obs_dim']}, residual={bool(policy.meta['residual'])}, "
+          f"{len(clips)} clip(s){' looped' if args.loop else ''}, threads {args.threads}", flush=True)
+
+    sim = viewer = None
+    if args.sim:
+        first = player.first_frame()
+        sim = SimRobot(args.scene, args.sim_pd, first["root_pos"], first["root_quat"], DEFAULT_JOINT_POS,
+                       band=args.sim_band)
+        viewer = Viewer(sim) if args.viewer else None
+    elif robot is None:
+        robot = RosRobot(args)
+
+    def on_signal(signum, frame):
+        if ctl.stop_request:  # second Ctrl-C: leave now
+            raise KeyboardInterrupt
+        ctl.stop_request = "Ctrl-C" if signum == signal.SIGINT else "SIGTERM"
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, on_signal)
+        signal.signal(signal.SIGTERM, on_signal)
+    if not args.autostart and sys.stdin is not None and sys.stdin.isatty():
+        def keyboard():
+            for _ in sys.stdin:
+                ctl.keyboard_start.set()
+        threading.Thread(target=keyboard, daemon=True).start()
+
+    log = {k: [] for k in ["t", "state", "t_state", "q", "qd", "tau_est", "quat", "gyro", "target", "kp", "kd",
+                           "ref_joint_pos", "ref_root_pos", "ref_root_quat", "action", "sent"]}
+    periods, overruns, ticks, st = [], 0, 0, None
+    paced = sim is None or args.realtime
+    wall0 = time.monotonic()
+    next_wall, prev_wall = wall0, None
+    try:
+        while True:
+            now_wall = time.monotonic()
+            if prev_wall is not None:
+                periods.append(now_wall - prev_wall)
+            prev_wall = now_wall
+            if sim is not None:
+                now = ticks * CONTROL_DT
+                st = sim.low_state(now)
+            else:
+                now = now_wall
+                st = robot.read()
+            was_policy = ctl.mode in ("policy", "end")
+            cmd = ctl.tick(st, now)
+            if cmd is not None:
+                if sim is not None:
+                    sim.apply_command(cmd)
+                else:
+                    robot.write(cmd)
+            if sim is not None and sim.band and ctl.mode == "policy":
+                sim.release_band()
+            # ---- log (50 Hz) ----
+            if args.log:
+                z = np.full(NUM_JOINTS, np.nan, np.float32)
+                ref = ctl.last.get("ref") if was_policy or ctl.mode in ("policy", "end") else None
+                log["t"].append(now); log["state"].append(STATES.index(ctl.mode))
+                log["t_state"].append(st["t"] if st is not None else np.nan)
+                for k, kk in (("q", "q"), ("qd", "dq"), ("tau_est", "tau_est")):
+                    log[k].append(st[kk] if st is not None else z)
+                log["quat"].append(st["quat"] if st is not None else np.full(4, np.nan))
+                log["gyro"].append(st["gyro"] if st is not None else np.full(3, np.nan))
+                for k in ("target", "kp", "kd"):
+                    log[k].append(cmd[{"target": "q"}.get(k, k)] if cmd is not None else z)
+                log["ref_joint_pos"].append(ref["joint_pos"] if ref is not None else z)
+                log["ref_root_pos"].append(ref["root_pos"] if ref is not None else np.full(3, np.nan))
+                log["ref_root_quat"].append(ref["root_quat"] if ref is not None else np.full(4, np.nan))
+                log["action"].append(ctl.last["action"] if ref is not None else z)
+                log["sent"].append(cmd is not None)
+                ctl.last = {}
+            ticks += 1
+            if ctl.mode == "damping" and now - ctl.t_enter >= args.exit_damping_s - 1e-9:
+                break
+            # ---- advance: simulation or the wall clock ----
+            if sim is not None:
+                for _ in range(DECIMATION):
+                    sim.physics_step()
+                if viewer is not None and not viewer.sync(player.frame()):
+                    ctl.stop_request = ctl.stop_request or "viewer closed"
+            if paced:
+                next_wall += CONTROL_DT
+                delay = next_wall - time.monotonic()
+                if delay <= 0:  # overrun: this tick took past the next one's start; stay on the grid
+                    overruns += 1
+                    if delay < -CONTROL_DT:  # more than a whole period late: skip the missed ticks
+                        next_wall += int(-delay // CONTROL_DT) * CONTROL_DT
+                elif sim is not None:
+                    time.sleep(delay)
+                else:  # robot: wait in 5 ms slices, and tick at once (-> damping) when /lowstate goes stale
+                    watch = ctl.mode not in ("wait", "damping") and hasattr(robot, "last_state_time")
+                    while (delay := next_wall - time.monotonic()) > 0:
+                        stale_at = robot.last_state_time() + args.stale_ms / 1000.0 if watch else math.inf
+                        if time.monotonic() > stale_at:
+                            break
+                        time.sleep(min(delay, 0.005, max(stale_at - time.monotonic(), 0.0) + 1e-4))
+    except KeyboardInterrupt:
+        if robot is not None and st is not None:
+            robot.write(ctl.damping_cmd(st))
+    finally:
+        if robot is not None and hasattr(robot, "close"):
+            robot.close()
+    stats = summarize(ctl, periods if paced else [], overruns, ticks)
+    if args.log:
+        arrays = {k: np.asarray(v) for k, v in log.items()}
+        np.savez(args.log, **arrays, events=json.dumps(ctl.events), stats=json.dumps(stats),
+                 joint_names=np.array(JOINT_NAMES), states=np.array(STATES))
+    print("[deploy] " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in stats.items()),
+          flush=True)
+    stats["exit_reason"] = ctl.reason
+    stats["events"] = ctl.events
+    return stats
+
+
+SAFE_END_REASONS = ("end hold done", "--duration reached", "Ctrl-C", "SIGTERM", "viewer closed")
+
+if __name__ == "__main__":
+    torch.set_num_interop_threads(1)
+    args = tyro.cli(Args)
+    if args.sim_robot_node:
+        anchor = None
+        if args.motion:
+            m = mujoco.MjModel.from_xml_path(args.scene)
+            c = load_clip(expand_library(args.motion)[0], m)
+            anchor = {"root_pos": c["root_pos"][0], "root_quat": c["root_quat"][0]}
+        run_sim_robot_node(args, anchor)
+    else:
+        stats = main(args)
+        sys.exit(0 if stats["exit_reason"] in SAFE_END_REASONS else 3)
