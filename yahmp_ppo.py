@@ -373,9 +373,10 @@ class MotionLibrary:
     Loading: one header pass (the frame count of each file, ~0.1 ms) to preallocate the host arrays, then a
     thread pool reads, checks and encodes the clips straight into their rows (file reads, CRCs and numpy
     kernels release the GIL; the zip/npy parsing does not), and one host->device copy per tensor. Measured
-    on 2 shared CPU cores: ~2.7 ms per 500-frame clip (~1.5 of it np.load + checks), i.e. ~33 s for 12,000
+    on 2 shared CPU cores: ~3 ms per 500-frame clip (~1.5 of it np.load + checks), i.e. ~36 s for 12,000
     clips from the page cache. Sampling (AdaptiveSampler) is O(log C + log F) per sample (searchsorted on
-    cumulative sums) and reads O(1) rows here per environment."""
+    cumulative sums) and reads O(1) rows here per environment; its own per-frame state (failure EMA, counts,
+    smoothed fp32 + fp64 cdf) adds 20 B/frame = 0.12 GB for 6 M frames."""
 
     POS_SCALE = 2.0 ** -14  # m per int16 step of a tracked body's offset from the pelvis (range +-2 m)
     QUAT_SCALE = 2.0 ** -14  # per step of a smallest-three component (|c| <= 1/sqrt(2) < 2^15 steps / 2)

@@ -141,9 +141,11 @@ def test_env_observation_shapes(env):
     # history filled with the current (noise-free) block at reset, oldest first
     hist = obs[:, 157:].view(N_ENVS, 10, 157)
     torch.testing.assert_close(hist, block[:, None].expand(-1, 10, -1))
-    # after one step the newest history entry is the block the policy acted on
-    obs2 = env.step(torch.zeros(N_ENVS, 29))[0]
-    torch.testing.assert_close(obs2[:, 157 + 9 * 157:], block)
+    # after one step the newest history entry is the block the policy acted on (envs that reset at the clip end
+    # refill their history instead: left out)
+    obs2, _, _, terminated, truncated, _ = env.step(torch.zeros(N_ENVS, 29))
+    kept = ~(terminated | truncated)
+    torch.testing.assert_close(obs2[kept, 157 + 9 * 157:], block[kept])
     assert torch.isfinite(obs2).all()
 
 
