@@ -723,7 +723,8 @@ def run_mujoco(policies, units, args, keep: set) -> list[list[dict]]:
         flat = [_eval_unit(t) for t in tasks]
     else:
         order = sorted(range(len(tasks)), key=lambda i: -(tasks[i][1][3] - tasks[i][1][2]))  # longest clips first
-        with mp.get_context("fork").Pool(nproc, _worker_init, (args.model,)) as pool:
+        # spawn, not fork: a forked child of a process whose torch/Warp threads are running can deadlock
+        with mp.get_context("spawn").Pool(nproc, _worker_init, (args.model,)) as pool:
             done = pool.map(_eval_unit, [tasks[i] for i in order], chunksize=1)
         flat = [None] * len(tasks)
         for i, r in zip(order, done):

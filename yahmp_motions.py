@@ -666,7 +666,7 @@ def convert(srcs, out: Path, fps=None, isaac=False, trim=False, trim_window=5, w
     if not jobs:
         raise ClipError(" ".join(map(str, srcs)) or "convert", "no source file (.pkl, .csv, .npz) given or found")
     todo = [(s, d) for s, d in jobs if force or not (d.exists() and d.stat().st_mtime >= s.stat().st_mtime)]
-    g1_model()  # loaded once here, shared by the forked workers
+    g1_model()  # loaded here (FK of the main process); each spawned worker loads its own copy
     opt = dict(fps=fps, isaac=isaac, trim=trim, trim_window=trim_window, compress=compress)
     workers = max(1, min(workers, len(todo)))
     print(f"{len(jobs)} source file(s): {len(jobs) - len(todo)} already converted, converting {len(todo)} "
@@ -674,7 +674,9 @@ def convert(srcs, out: Path, fps=None, isaac=False, trim=False, trim_window=5, w
     report = {"converted": 0, "skipped": len(jobs) - len(todo), "bad": [], "frames_in": 0, "frames_out": 0,
               "seconds": 0.0}  # fmt: skip
     t0 = time.perf_counter()
-    pool = multiprocessing.Pool(workers) if workers > 1 else None
+    # spawn, not fork: forking a process whose torch/Warp threads are running (a test session, a notebook) can
+    # deadlock the children
+    pool = multiprocessing.get_context("spawn").Pool(workers) if workers > 1 else None
     try:
         results = (pool.imap_unordered if pool else map)(_convert_one, [(s, d, opt) for s, d in todo])
         bar = tqdm(results, total=len(todo), desc="convert", unit="clip", disable=not progress or len(todo) < 2)

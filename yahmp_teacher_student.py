@@ -1,0 +1,2144 @@
+"""yahmp_teacher_student.py: YAHMP teacher-student training in one file (the study's sixth design axis).
+
+Paper, "Teacher-student": first a teacher actor is trained with PPO on privileged simulation-only information;
+then it is frozen and a student that sees only deployable observations is trained with PPO plus a penalty toward
+the teacher's action distribution,  L_student = L_PPO + lambda KL(pi_student || pi_teacher),  lambda linearly
+annealed from 0.1 to 0.07 over student training. Both stages run 20,000 iterations with 8,192 envs by default.
+
+    python yahmp_teacher_student.py                                  # both stages (GPU): teacher, then student
+    python yahmp_teacher_student.py --stage teacher                  # -> runs/X/teacher/checkpoint.pt
+    python yahmp_teacher_student.py --stage student --teacher runs/X/teacher/checkpoint.pt   # -> runs/Y/student/
+    python yahmp_teacher_student.py --stage both --num-envs 8 --iterations 5 --device cpu --motions DIR  # CPU smoke
+    python yahmp_teacher_student.py --stage student --teacher T.pt --no-residual --history 20  # any design axis
+
+The environment, reward, sampling, randomization, networks and PPO below are a COPY of yahmp_ppo.py (scripts are
+self-contained by design; tests/test_teacher_student.py proves the student's observations equal yahmp_ppo.py's
+bit for bit). What is new is the section "TEACHER-STUDENT" (teacher actor, future reference encoder, KL, lambda
+schedule, teacher checkpoints), the KL term in ppo_update, and main(), which runs the stages. The student
+checkpoint has exactly yahmp_ppo.py's format, so yahmp_eval.py, yahmp_deploy.py and --export-onnx take it as is.
+Conventions (model, clip format, observation layout, checkpoint) are those of the project's SPEC.md.
+"""
+
+import csv
+import dataclasses
+import glob
+import json
+import math
+import os
+import random
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import mujoco
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+
+ROOT = Path(__file__).resolve().parent
+SCENE_XML = ROOT / "assets" / "scene.xml"
+
+
+# ======================================================================================================
+# ARGUMENTS
+# ======================================================================================================
+@dataclass
+class Args:
+    # ---- design axes of the study (nominal first) ----
+    ref_vel: bool = True
+    """motion command includes the reference joint velocities (nominal); --no-ref-vel is the Pos-ref-only variant"""
+    history: int = 10
+    """number of past [command, proprioception] blocks fed to the 1D conv encoder (0 = No history; else >= 4)"""
+    residual: bool = True
+    """residual actions around the reference joints (eq. 4); --no-residual acts around the default pose (eq. 5)"""
+    actuation: Literal["mechanics", "stiff"] = "mechanics"
+    """actuation profile: mechanics-based gains (eqs. 7-8, nominal) or the stiffer fixed-scale profile"""
+    hand_force: bool = False
+    """hand-force randomization (FALCON-style torque-feasible forces at a hand, capped at 20 N)"""
+
+    # ---- teacher-student (paper "Teacher-student"): the stages and what the teacher sees ----
+    stage: Literal["teacher", "student", "both"] = "both"
+    """teacher: PPO on privileged inputs -> <run-dir>/teacher/checkpoint.pt; student: PPO + lambda
+    KL(student || teacher) on deployable observations (needs --teacher) -> <run-dir>/student/checkpoint.pt in
+    yahmp_ppo.py's format; both: teacher, then student from the teacher checkpoint just written"""
+    teacher: Optional[str] = None
+    """teacher checkpoint for --stage student; refused unless its joints, dt, command layout and action
+    semantics match the student's environment"""
+    teacher_future: int = 12
+    """teacher only: number of future reference command blocks (encoded by a small 1D conv net); 0 disables them"""
+    teacher_future_spacing: int = 4
+    """teacher only: control steps between future command blocks (t+4, t+8, ...; frames past the clip end
+    repeat its last frame)"""
+
+    # ---- run settings ----
+    motions: str = "assets/motions"
+    """motion library: a .npz clip, a directory (recursive), a .txt list file or a glob (SPEC clip format)"""
+    num_envs: int = 8192
+    """number of parallel simulated robots (in total: split evenly over torchrun ranks)"""
+    iterations: int = 20000
+    """total number of PPO iterations (each collects num_steps x num_envs env steps); a resumed run goes on to it"""
+    device: str = "cuda" if torch.cuda.is_available() else "cpu"
+    """torch / Warp device: cuda (or cuda:N) or cpu"""
+    seed: int = 1
+    """random seed (torch, numpy, python); each torchrun rank adds its rank"""
+    run_dir: Optional[str] = None
+    """output directory; each stage writes <run-dir>/teacher or <run-dir>/student (tensorboard events,
+    checkpoint.pt, clip statistics); default runs/<timestamp>"""
+    overwrite: bool = False
+    """allow writing into an existing stage directory"""
+    save_every: int = 500
+    """write checkpoint.pt (and clip_stats.csv) every this many iterations, and at the end"""
+    resume: Optional[str] = None
+    """teacher or student checkpoint to continue from exactly (iteration, optimizer, normalizers, sampler,
+    RNG): that stage continues (a teacher of --stage both is followed by the student); same run dir by default"""
+    export_onnx: Optional[str] = None
+    """export the actor of this student checkpoint to <checkpoint>.onnx (normalizer + encoder + MLP mean)
+    and exit"""
+    benchmark: bool = False
+    """measure speed instead of training: 2 warm-up iterations, benchmark_iterations timed end to end, as many
+    again with a synchronizing time split, then physics alone; prints one table"""
+    benchmark_iterations: int = 10
+    """iterations per --benchmark phase (end-to-end, then time split)"""
+    domain_rand: bool = True
+    """domain randomization (friction, torso COM, observation noise, pushes); --no-domain-rand for debugging"""
+    max_episode_s: float = 10.0
+    """episode time-out in seconds (also at the end of the clip); time-outs bootstrap the value"""
+    nconmax: int = 48
+    """contacts per world (pooled over worlds); a G1 on flat ground has 28 foot contacts (14 capsules x 2)"""
+    njmax: int = 256
+    """constraint rows per world (hard limit): 28 contacts x 4 pyramid rows + joint limits, with margin"""
+    log_every: int = 1
+    """print the console line and write tensorboard scalars every this many iterations"""
+
+    # ---- PPO (paper's PPO table) ----
+    num_steps: int = 24
+    """rollout steps per env per iteration"""
+    update_epochs: int = 5
+    """learning epochs per iteration"""
+    num_minibatches: int = 4
+    """mini-batches per epoch"""
+    learning_rate: float = 1e-3
+    """initial learning rate (adapted on the KL divergence)"""
+    desired_kl: float = 0.01
+    """target KL for the adaptive learning rate (lr /1.5 above 2x, x1.5 below 0.5x)"""
+    lr_min: float = 1e-5
+    """floor of the adaptive learning rate (rsl_rl's)"""
+    lr_max: float = 1e-2
+    """ceiling of the adaptive learning rate"""
+    gamma: float = 0.99
+    """discount factor"""
+    gae_lambda: float = 0.95
+    """GAE lambda"""
+    clip_coef: float = 0.2
+    """PPO clip parameter (policy ratio and value clipping)"""
+    vf_coef: float = 1.0
+    """value loss coefficient (clipped value loss)"""
+    ent_coef: float = 0.005
+    """entropy coefficient"""
+    max_grad_norm: float = 1.0
+    """gradient norm clip"""
+    init_std: float = 1.0
+    """initial policy standard deviation"""
+
+    # ---- student PPO (paper's PPO table, teacher-student column); the teacher stage uses the values above ----
+    student_learning_rate: float = 3e-4
+    """student: initial learning rate (adapted on the KL divergence)"""
+    student_desired_kl: float = 0.008
+    """student: target KL for the adaptive learning rate"""
+    student_init_std: float = 0.4
+    """student: initial policy standard deviation"""
+    kl_coef_start: float = 0.1
+    """student: coefficient lambda of KL(student || teacher) at the first iteration"""
+    kl_coef_end: float = 0.07
+    """student: lambda at the last iteration (linear in between)"""
+
+
+# ======================================================================================================
+# ROBOT CONSTANTS (SPEC "Model"; paper's table "PD gains and action scales")
+# ======================================================================================================
+JOINT_NAMES = [n + "_joint" for n in [
+    "left_hip_pitch", "left_hip_roll", "left_hip_yaw", "left_knee", "left_ankle_pitch", "left_ankle_roll",
+    "right_hip_pitch", "right_hip_roll", "right_hip_yaw", "right_knee", "right_ankle_pitch", "right_ankle_roll",
+    "waist_yaw", "waist_roll", "waist_pitch", "left_shoulder_pitch", "left_shoulder_roll", "left_shoulder_yaw",
+    "left_elbow", "left_wrist_roll", "left_wrist_pitch", "left_wrist_yaw", "right_shoulder_pitch",
+    "right_shoulder_roll", "right_shoulder_yaw", "right_elbow", "right_wrist_roll", "right_wrist_pitch",
+    "right_wrist_yaw"]]
+TRACKED_BODIES = ["left_hip_roll_link", "left_knee_link", "left_ankle_roll_link", "right_hip_roll_link",
+                  "right_knee_link", "right_ankle_roll_link", "torso_link", "left_shoulder_roll_link",
+                  "left_elbow_link", "left_wrist_yaw_link", "right_shoulder_roll_link", "right_elbow_link",
+                  "right_wrist_yaw_link"]
+EVAL_BODIES = ["torso_link", "left_knee_link", "right_knee_link", "left_ankle_roll_link", "right_ankle_roll_link",
+               "left_elbow_link", "right_elbow_link", "left_wrist_yaw_link", "right_wrist_yaw_link"]
+FEET = ["left_ankle_roll_link", "right_ankle_roll_link"]
+EE_BODIES = ["left_ankle_roll_link", "right_ankle_roll_link", "left_wrist_yaw_link", "right_wrist_yaw_link"]
+PHYSICS_DT, DECIMATION = 0.005, 4
+CONTROL_DT = PHYSICS_DT * DECIMATION
+PRIVILEGED_DIM = 132
+
+_DEFAULT = {"hip_pitch": -0.312, "knee": 0.669, "ankle_pitch": -0.363, "shoulder_pitch": 0.2, "elbow": 0.6}
+DEFAULT_JOINT_POS = np.array([
+    (0.2 if n.startswith("left") else -0.2) if "shoulder_roll" in n else
+    next((v for k, v in _DEFAULT.items() if k in n), 0.0) for n in JOINT_NAMES], dtype=np.float32)
+
+# motor -> (reflected armature I [kg m^2], effort limit tau_max [N m]); joint groups per SPEC
+MOTORS = {"7520-14": (0.0101775, 88.0), "7520-22": (0.0251019, 139.0), "2x5020": (0.0072194, 50.0),
+          "5020": (0.0036097, 25.0), "4010": (0.00425, 5.0)}
+
+
+def joint_motor(name: str) -> str:
+    if any(k in name for k in ("hip_pitch", "hip_yaw", "waist_yaw")):
+        return "7520-14"
+    if any(k in name for k in ("hip_roll", "knee")):
+        return "7520-22"
+    if any(k in name for k in ("ankle", "waist_roll", "waist_pitch")):
+        return "2x5020"
+    if any(k in name for k in ("wrist_pitch", "wrist_yaw")):
+        return "4010"
+    return "5020"  # shoulders, elbow, wrist roll
+
+
+def stiff_gains(name: str) -> tuple[float, float]:
+    if "hip" in name:
+        return 100.0, 2.0
+    if "knee" in name or "waist" in name:
+        return 150.0, 4.0
+    if "ankle" in name:
+        return 40.0, 2.0
+    if "shoulder" in name or "elbow" in name:
+        return 40.0, 5.0
+    return 4.0, 0.2  # wrists
+
+
+def actuation_profile(profile: str) -> dict[str, np.ndarray]:
+    """kp, kd, action scale alpha, effort limit per joint (29, joint order).
+    mechanics (eqs. 7-8): kp = I w0^2, kd = 2 zeta I w0 (w0 = 2 pi 10, zeta = 2), alpha = 0.25 tau_max / kp.
+    stiff: the manual gains of the paper's table, alpha = 0.5 for all joints."""
+    armature = np.array([MOTORS[joint_motor(n)][0] for n in JOINT_NAMES])
+    effort = np.array([MOTORS[joint_motor(n)][1] for n in JOINT_NAMES])
+    if profile == "mechanics":
+        w0, zeta = 2 * math.pi * 10.0, 2.0
+        kp, kd = armature * w0**2, 2 * zeta * armature * w0
+        alpha = 0.25 * effort / kp
+    elif profile == "stiff":
+        kp, kd = (np.array(v) for v in zip(*[stiff_gains(n) for n in JOINT_NAMES]))
+        alpha = np.full(29, 0.5)
+    else:
+        raise ValueError(f"unknown actuation profile {profile!r}")
+    return {"kp": kp, "kd": kd, "action_scale": alpha, "effort_limit": effort}
+
+
+def load_model(profile: str) -> mujoco.MjModel:
+    """The G1 scene with the selected profile's PD gains written on its position actuators."""
+    mjm = mujoco.MjModel.from_xml_path(str(SCENE_XML))
+    prof = actuation_profile(profile)
+    mjm.actuator_gainprm[:, :] = 0.0
+    mjm.actuator_biasprm[:, :] = 0.0
+    mjm.actuator_gainprm[:, 0] = prof["kp"]
+    mjm.actuator_biasprm[:, 1] = -prof["kp"]
+    mjm.actuator_biasprm[:, 2] = -prof["kd"]
+    mjm.actuator_forcelimited[:] = 1
+    mjm.actuator_forcerange[:, 0], mjm.actuator_forcerange[:, 1] = -prof["effort_limit"], prof["effort_limit"]
+    mjm.actuator_ctrllimited[:] = 0
+    return mjm
+
+
+# ======================================================================================================
+# OBSERVATION LAYOUT (paper eqs. 1-3; SPEC "Observations": the released policy's layout)
+# ======================================================================================================
+def obs_layout(ref_vel: bool = True, history: int = 10) -> dict:
+    """Actor input layout [c_t, p_t, history]; returns dims and {name: [lo, hi]} (the checkpoint's obs_layout)."""
+    command_dim = 64 if ref_vel else 35
+    block_dim = command_dim + 93
+    names = [("command", command_dim), ("base_ang_vel", 3), ("projected_gravity", 3), ("joint_pos", 29),
+             ("joint_vel", 29), ("actions", 29)]
+    if history > 0:
+        names.append(("history", history * block_dim))
+    layout, lo = {}, 0
+    for name, n in names:
+        layout[name] = [lo, lo + n]
+        lo += n
+    return {"command_dim": command_dim, "block_dim": block_dim, "obs_dim": lo, "obs_layout": layout,
+            "privileged_dim": PRIVILEGED_DIM, "critic_dim": lo + PRIVILEGED_DIM}
+
+
+# ======================================================================================================
+# ROTATION HELPERS (torch, quaternions w, x, y, z)
+# ======================================================================================================
+def quat_mul(a, b):
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def quat_conj(q):
+    return torch.cat([q[..., :1], -q[..., 1:]], -1)
+
+
+def quat_apply(q, v):
+    """Rotate v by q: v + 2w (u x v) + 2 u x (u x v)."""
+    w, u = q[..., :1], q[..., 1:]
+    t = 2.0 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
+
+
+def quat_apply_inv(q, v):
+    return quat_apply(quat_conj(q), v)
+
+
+def quat_to_mat(q):
+    """(..., 4) w, x, y, z -> (..., 3, 3) rotation matrix."""
+    w, x, y, z = q.unbind(-1)
+    R = torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)
+    return R.reshape(*q.shape[:-1], 3, 3)
+
+
+def yaw_quat(q):
+    """Heading-only quaternion of q."""
+    w, x, y, z = q.unbind(-1)
+    yaw = torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    zero = torch.zeros_like(yaw)
+    return torch.stack([torch.cos(yaw / 2), zero, zero, torch.sin(yaw / 2)], -1)
+
+
+def quat_from_euler(roll, pitch, yaw):
+    cr, sr, cp, sp, cy, sy = (torch.cos(roll / 2), torch.sin(roll / 2), torch.cos(pitch / 2), torch.sin(pitch / 2),
+                              torch.cos(yaw / 2), torch.sin(yaw / 2))
+    return torch.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+                        cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy], -1)
+
+
+def quat_angle(q):
+    """Rotation angle of q in [0, pi]."""
+    return 2.0 * torch.atan2(q[..., 1:].norm(dim=-1), q[..., 0].abs())
+
+
+def roll_pitch(q):
+    """roll = atan2(2(wx + yz), 1 - 2(x^2 + y^2)), pitch = asin(clamp(2(wy - zx), -1, 1))."""
+    w, x, y, z = q.unbind(-1)
+    return (torch.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+            torch.asin(torch.clamp(2 * (w * y - z * x), -1.0, 1.0)))
+
+
+def rot6d(R):
+    """First two columns of R, column-major flattened [c0, c1] (..., 6)."""
+    return torch.cat([R[..., :, 0], R[..., :, 1]], -1)
+
+
+# ======================================================================================================
+# MOTION LIBRARY (SPEC "Motion clip format"): all clips in flat device tensors
+# ======================================================================================================
+def resolve_motion_paths(spec: str) -> list[Path]:
+    """A .npz file, a directory (recursive *.npz, sorted), a .txt list file (relative to its folder, '#'
+    comments) or a glob."""
+    p = Path(spec)
+    if p.is_dir():
+        paths = sorted(p.rglob("*.npz"))
+    elif p.suffix == ".txt" and p.is_file():
+        paths = []
+        for line in p.read_text().splitlines():
+            line = line.split("#", 1)[0].strip()
+            if line:
+                paths.append((p.parent / line) if not os.path.isabs(line) else Path(line))
+    elif p.suffix == ".npz" and p.is_file():
+        paths = [p]
+    else:
+        paths = [Path(x) for x in sorted(glob.glob(spec, recursive=True)) if x.endswith(".npz")]
+    if not paths:
+        raise SystemExit(f"error: {spec}: no motion clips found (a .npz, a directory, a .txt list or a glob)")
+    return paths
+
+
+def load_clip(path: Path, body_names: list[str]) -> dict[str, np.ndarray]:
+    """Read and check one clip; stops with `error: <file>: <problem>`."""
+    def fail(msg):
+        raise SystemExit(f"error: {path}: {msg}")
+    try:
+        z = np.load(path, allow_pickle=False)
+    except Exception as e:  # noqa: BLE001
+        fail(f"cannot read ({e})")
+    with z:
+        keys = ["fps", "joint_names", "body_names", "joint_pos", "joint_vel", "body_pos_w", "body_quat_w",
+                "body_lin_vel_w", "body_ang_vel_w"]
+        missing = [k for k in keys if k not in z.files]
+        if missing:
+            fail(f"missing keys {missing}")
+        if abs(float(z["fps"]) - 50.0) > 1e-6:
+            fail(f"fps is {float(z['fps'])}, expected 50")
+        if list(z["joint_names"]) != JOINT_NAMES:
+            fail("joint_names differ from the model's")
+        if list(z["body_names"]) != body_names:
+            fail("body_names differ from the model's")
+        out = {k: np.asarray(z[k], dtype=np.float32) for k in keys[3:]}
+    T = out["joint_pos"].shape[0]
+    if T < 2:
+        fail("fewer than 2 frames")
+    for k, v in out.items():
+        if v.shape[0] != T:
+            fail(f"{k} has {v.shape[0]} frames, joint_pos has {T}")
+        if not np.isfinite(v).all():
+            fail(f"{k} has non-finite values")
+    return out
+
+
+class MotionLibrary:
+    """All clips concatenated: frame g of clip c is row clip_start[c] + g of the flat tensors. Keeps only what
+    the environment reads: joints and the pelvis + 13 tracked bodies (index 0 = pelvis, 1..13 = TRACKED_BODIES).
+
+    Storage per frame (issue 7 "Memory": 12,000 clips x 10 s x 50 Hz = 6 M frames in < 4 GB):
+      command  (F, 71) float32  284 B  the fp32 clip values, bit for bit: joint_pos 29 | joint_vel 29 | pelvis
+                                       pos 3 | quat 4 | lin vel 3 | ang vel 3 (the actor's command c_t, eq. 1,
+                                       and the pelvis terms of rewards/terminations read exactly these)
+      body_i16 (F, 13, 6) int16 156 B  tracked bodies (rewards, terminations, metrics only): position offset
+                                       from the ref pelvis in WORLD axes, fixed point 2^-14 m (|offset| < 2 m,
+                                       error <= 3.1e-5 m; pos_w = pelvis_pos_w + offset) | orientation as
+                                       "smallest three" int16 (the largest |component| dropped and rebuilt from
+                                       the unit norm; 15-bit values, step 2^-14; the low bits of the three
+                                       carry the dropped index (2 bits) and the sign of the quaternion, so
+                                       q, not just +-q, comes back; angle error ~1e-4 rad)
+      body_f16 (F, 13, 6) float16 156 B tracked bodies' world linear | angular velocity (relative error
+                                       <= 2^-11 = 4.9e-4)
+      frame_clip (F,) int32       4 B  clip of every frame (sampler)
+    = 600 B/frame (was 968: 240 fp32 + an int64 frame_clip) -> 3.6 GB (3.35 GiB) for 6 M frames (was 5.8 GB).
+    Loading: one header pass (the frame count of each file, ~0.1 ms) to preallocate the host arrays, then a
+    thread pool reads, checks and encodes the clips straight into their rows (file reads, CRCs and numpy
+    kernels release the GIL; the zip/npy parsing does not), and one host->device copy per tensor. Measured
+    on 2 shared CPU cores: ~3 ms per 500-frame clip (~1.5 of it np.load + checks), i.e. ~36 s for 12,000
+    clips from the page cache. Sampling (AdaptiveSampler) is O(log C + log F) per sample (searchsorted on
+    cumulative sums) and reads O(1) rows here per environment; its own per-frame state (failure EMA, counts,
+    smoothed fp32 + fp64 cdf) adds 20 B/frame = 0.12 GB for 6 M frames."""
+
+    POS_SCALE = 2.0 ** -14  # m per int16 step of a tracked body's offset from the pelvis (range +-2 m)
+    QUAT_SCALE = 2.0 ** -14  # per step of a smallest-three component (|c| <= 1/sqrt(2) < 2^15 steps / 2)
+
+    def __init__(self, spec: str, model_body_names: list[str], device: str, workers: Optional[int] = None):
+        from concurrent.futures import ThreadPoolExecutor
+        self.paths = resolve_motion_paths(spec)
+        keep = [model_body_names.index(n) for n in ["pelvis"] + TRACKED_BODIES]
+        if workers is None:
+            cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+            workers = min(8, cores)  # the zip/npy parsing holds the GIL: more threads than cores only contend
+        pool = ThreadPoolExecutor(max(1, workers))
+        try:
+            lengths = list(pool.map(lambda p: self._clip_frames(p, model_body_names), self.paths))
+            F = int(sum(lengths))
+            starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+            host = {"command": np.empty((F, 71), np.float32), "body_i16": np.empty((F, 13, 6), np.int16),
+                    "body_f16": np.empty((F, 13, 6), np.float16)}
+            for _ in pool.map(lambda i: self._fill(host, int(starts[i]), lengths[i], self.paths[i],
+                                                   model_body_names, keep), range(len(self.paths))):
+                pass
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+        self.command = torch.from_numpy(host["command"]).to(device)  # (F, 71) fp32
+        self.body_i16 = torch.from_numpy(host["body_i16"]).to(device)  # (F, 13, 6) int16
+        self.body_f16 = torch.from_numpy(host["body_f16"]).to(device)  # (F, 13, 6) fp16
+        del host
+        self.joint_pos, self.joint_vel = self.command[:, 0:29], self.command[:, 29:58]  # (F, 29) views
+        self.clip_len = torch.tensor(lengths, device=device, dtype=torch.long)  # (C,)
+        self.clip_start = torch.cumsum(self.clip_len, 0) - self.clip_len  # (C,)
+        self.num_clips, self.num_frames = len(lengths), F
+        self.names = [p.stem for p in self.paths]
+        # clip index of every flat frame (for the per-frame failure statistics)
+        self.frame_clip = torch.repeat_interleave(torch.arange(self.num_clips, device=device, dtype=torch.int32),
+                                                  self.clip_len)
+        per_frame = [self.command, self.body_i16, self.body_f16, self.frame_clip]
+        self.nbytes = sum(t.numel() * t.element_size() for t in per_frame)
+        self.bytes_per_frame = self.nbytes / max(F, 1)
+
+    # ------------------------------------------------------------------ loading (host side, worker threads)
+    @staticmethod
+    def _clip_frames(path: Path, body_names: list[str]) -> int:
+        """Frame count from the joint_pos.npy header (no data read); a file this cannot parse goes through
+        load_clip, which stops with its error."""
+        import zipfile
+        try:
+            with zipfile.ZipFile(path) as zf, zf.open("joint_pos.npy") as f:
+                version = np.lib.format.read_magic(f)
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape = read(f)[0]
+            if len(shape) == 2 and shape[0] >= 2:
+                return int(shape[0])
+        except Exception:  # noqa: BLE001
+            pass
+        return int(load_clip(path, body_names)["joint_pos"].shape[0])
+
+    @classmethod
+    def _fill(cls, host: dict, start: int, T: int, path: Path, body_names: list[str], keep: list[int]):
+        """Read, check and encode one clip into rows start .. start+T of the preallocated host arrays."""
+        clip = load_clip(path, body_names)
+        if clip["joint_pos"].shape[0] != T:
+            raise SystemExit(f"error: {path}: changed while loading ({clip['joint_pos'].shape[0]} frames, "
+                             f"header said {T})")
+        rows = slice(start, start + T)
+        bp, bq = clip["body_pos_w"][:, keep], clip["body_quat_w"][:, keep]  # (T, 14, .)
+        bv, bw = clip["body_lin_vel_w"][:, keep], clip["body_ang_vel_w"][:, keep]
+        cmd = host["command"][rows]
+        cmd[:, 0:29], cmd[:, 29:58] = clip["joint_pos"], clip["joint_vel"]
+        cmd[:, 58:61], cmd[:, 61:65], cmd[:, 65:68], cmd[:, 68:71] = bp[:, 0], bq[:, 0], bv[:, 0], bw[:, 0]
+        offset = bp[:, 1:] - bp[:, :1]  # (T, 13, 3) world axes, fp32 as the decoder adds it back
+        far = float(np.abs(offset).max())
+        if far >= 32767 * cls.POS_SCALE:
+            raise SystemExit(f"error: {path}: a tracked body is {far:.2f} m from the pelvis along an axis "
+                             f"(the library stores offsets under 2 m)")
+        host["body_i16"][rows, :, 0:3] = np.rint(offset / cls.POS_SCALE).astype(np.int16)
+        host["body_i16"][rows, :, 3:6] = cls.encode_quat(bq[:, 1:])
+        vel = np.concatenate([bv[:, 1:], bw[:, 1:]], -1)
+        if float(np.abs(vel).max()) >= 65504.0:
+            raise SystemExit(f"error: {path}: a tracked body velocity exceeds the float16 range")
+        host["body_f16"][rows] = vel.astype(np.float16)
+
+    @classmethod
+    def encode_quat(cls, q: np.ndarray) -> np.ndarray:
+        """(..., 4) w,x,y,z -> (..., 3) int16 smallest three: bit 0 of the first two = the dropped index, bit 0
+        of the third = the sign flip that made the dropped component positive; value = (stored >> 1) * 2^-14.
+        Component-major (4, n) arithmetic: numpy is slow along a last axis of 4."""
+        shape = q.shape[:-1]
+        c = np.ascontiguousarray(q.reshape(-1, 4).T, dtype=np.float32)  # (4, n)
+        c /= np.sqrt((c * c).sum(0))  # fp32: 1e-7 << the 6e-5 step
+        a = np.abs(c)
+        idx = np.where(a[1] > a[0], 1, 0)  # argmax (first on ties) by pairwise comparisons
+        idx = np.where(np.maximum(a[2], a[3]) > np.maximum(a[0], a[1]), np.where(a[3] > a[2], 3, 2), idx)
+        flip = np.choose(idx, c) < 0
+        rest = np.stack([np.where(idx > j, c[j], c[j + 1]) for j in range(3)])  # the other three, in order
+        k = np.rint(rest * np.float32(1.0 / cls.QUAT_SCALE)).astype(np.int16)  # |k| <= 11586
+        s = np.where(flip, -k, k) << 1
+        s[0] |= (idx & 1).astype(np.int16)
+        s[1] |= (idx >> 1).astype(np.int16)
+        s[2] |= flip.astype(np.int16)
+        return s.T.reshape(shape + (3,))
+
+    @staticmethod
+    def decode_quat(s: torch.Tensor) -> torch.Tensor:
+        """Inverse of encode_quat: (..., 3) int16 -> (..., 4) unit float32 quaternions (elementwise ops only)."""
+        s = s.int()
+        idx = (s[..., 0] & 1) | ((s[..., 1] & 1) << 1)
+        sign = 1.0 - 2.0 * (s[..., 2] & 1).float()
+        r0, r1, r2 = ((s >> 1).float() * MotionLibrary.QUAT_SCALE).unbind(-1)
+        big = (1.0 - r0 * r0 - r1 * r1 - r2 * r2).clamp(min=0.0).sqrt()
+        q = torch.stack([torch.where(idx == 0, big, r0), torch.where(idx == 1, big, torch.where(idx > 1, r1, r0)),
+                         torch.where(idx == 2, big, torch.where(idx > 2, r2, r1)), torch.where(idx == 3, big, r2)], -1)
+        return q * (sign / q.norm(dim=-1)).unsqueeze(-1)
+
+    # ------------------------------------------------------------------ lookup (device side)
+    def frames(self, g: torch.Tensor) -> dict:
+        """Reference quantities at flat frames g (N,): q, qd (N, 29) and pos, quat, lin_vel, ang_vel (N, 14, .)
+        of the pelvis (index 0, the exact fp32 values) and the 13 tracked bodies (decoded)."""
+        c, bi, bf = self.command[g], self.body_i16[g], self.body_f16[g].float()
+        pelvis = c[:, None, 58:61]
+        return {"q": c[:, 0:29], "qd": c[:, 29:58],
+                "pos": torch.cat([pelvis, pelvis + bi[..., 0:3].float() * self.POS_SCALE], 1),
+                "quat": torch.cat([c[:, None, 61:65], self.decode_quat(bi[..., 3:6])], 1),
+                "lin_vel": torch.cat([c[:, None, 65:68], bf[..., 0:3]], 1),
+                "ang_vel": torch.cat([c[:, None, 68:71], bf[..., 3:6]], 1)}
+
+
+# ======================================================================================================
+# ADAPTIVE SAMPLING OF CLIPS AND PHASES (issue 3): failure EMAs, O(log N) sampling by cumulative sums
+# ======================================================================================================
+class AdaptiveSampler:
+    """Failures (not time-outs) kept as an EMA per clip and per phase bin (one bin per control step of each
+    clip, i.e. per library frame). Clip p = 0.2 normalized(fail + 1/N) + 0.8 uniform, capped at 200/N;
+    phase p = 0.2 normalized(forward-smoothed fail, kernel 1, 0.8, 0.64) + 0.8 uniform. Counts are
+    accumulated each step (O(envs)) and folded into the EMAs and the cumulative sums once per iteration."""
+
+    def __init__(self, lib: MotionLibrary, alpha: float = 1e-3, adaptive_frac: float = 0.2, cap: float = 200.0,
+                 kernel=(1.0, 0.8, 0.64)):
+        self.lib, self.alpha, self.frac, self.kernel = lib, alpha, adaptive_frac, kernel
+        C, F, dev = lib.num_clips, lib.num_frames, lib.clip_len.device
+        self.cap = min(1.0, cap / C)
+        self.clip_fail = torch.zeros(C, device=dev)  # EMA of failures per clip
+        self.frame_fail = torch.zeros(F, device=dev)  # EMA of failures per (clip, phase bin)
+        self.clip_fail_count = torch.zeros(C, device=dev)  # counts since the last refresh
+        self.frame_fail_count = torch.zeros(F, device=dev)
+        self.steps_since_refresh = 0
+        # lifetime statistics (the CSV): attempts, completions (reached the clip end), failures
+        self.attempts = torch.zeros(C, device=dev)
+        self.completions = torch.zeros(C, device=dev)
+        self.failures = torch.zeros(C, device=dev)
+        self.refresh()
+
+    def record_failures(self, clip: torch.Tensor, frame: torch.Tensor, failed: torch.Tensor):
+        """Accumulate this step's failures (bool mask (N,)) at their (clip, frame); no host sync."""
+        w = failed.float()
+        self.clip_fail_count.index_add_(0, clip, w)
+        self.frame_fail_count.index_add_(0, self.lib.clip_start[clip] + frame, w)
+        self.failures.index_add_(0, clip, w)
+        self.steps_since_refresh += 1
+
+    def refresh(self):
+        """Fold the step counts into the EMAs (alpha per step) and rebuild the cumulative sums."""
+        k = self.steps_since_refresh
+        decay = (1.0 - self.alpha) ** k
+        self.clip_fail.mul_(decay).add_(self.alpha * self.clip_fail_count)
+        self.frame_fail.mul_(decay).add_(self.alpha * self.frame_fail_count)
+        self.clip_fail_count.zero_()
+        self.frame_fail_count.zero_()
+        self.steps_since_refresh = 0
+        C = self.lib.num_clips
+        adaptive = self.clip_fail + 1.0 / C
+        p = self.frac * adaptive / adaptive.sum() + (1.0 - self.frac) / C
+        for _ in range(10):  # cap at 200/N: capped clips get the cap, the others share the rest proportionally
+            over = p >= self.cap
+            rest = torch.where(over, torch.zeros_like(p), p)
+            scale = (1.0 - self.cap * over.sum()) / rest.sum().clamp(min=1e-12)
+            p = torch.where(over, torch.full_like(p, self.cap), rest * scale)
+        self.clip_prob = p
+        self.clip_cdf = torch.cumsum(p, 0)
+        # forward-looking smoothing inside each clip: s[f] = fail[f] + 0.8 fail[f+1] + 0.64 fail[f+2]
+        s = self.frame_fail.clone()
+        for j, kw in enumerate(self.kernel[1:], start=1):
+            shifted = torch.zeros_like(s)
+            shifted[:-j] = self.frame_fail[j:]
+            same = torch.zeros_like(s, dtype=torch.bool)
+            same[:-j] = self.lib.frame_clip[j:] == self.lib.frame_clip[:-j]
+            s += kw * torch.where(same, shifted, torch.zeros_like(s))
+        self.frame_smooth = s
+        self.frame_cdf = torch.cumsum(s.double(), 0)  # float64: many frames
+
+    def phase_prob(self, c: int) -> torch.Tensor:
+        """Phase distribution over the start frames of clip c (all but the last frame); for tests and stats."""
+        L, start = int(self.lib.clip_len[c]), int(self.lib.clip_start[c])
+        s = self.frame_smooth[start:start + L - 1]
+        uni = torch.full_like(s, 1.0 / (L - 1))
+        return uni if float(s.sum()) <= 0 else self.frac * s / s.sum() + (1 - self.frac) * uni
+
+    def sample(self, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """n (clip, start frame) pairs; O(log C + log F) each (torch.searchsorted); no host sync."""
+        dev = self.clip_cdf.device
+        u = torch.rand(n, device=dev) * self.clip_cdf[-1]
+        clip = torch.searchsorted(self.clip_cdf, u.unsqueeze(-1)).squeeze(-1).clamp(max=self.lib.num_clips - 1)
+        L, start = self.lib.clip_len[clip], self.lib.clip_start[clip]
+        span = (L - 1).float()  # start frames 0 .. L-2 (at least one step to track)
+        uniform = torch.clamp((torch.rand(n, device=dev) * span).long(), max=L - 2)
+        # failure-driven phase: invert the clip's slice of the flat cumulative sum
+        zero = torch.zeros_like(start, dtype=torch.float64)
+        base = torch.where(start > 0, self.frame_cdf[(start - 1).clamp(min=0)], zero)  # cdf before the clip
+        mass = self.frame_cdf[start + L - 2] - base  # mass over frames 0..L-2
+        v = base + torch.rand(n, device=dev, dtype=torch.float64) * mass
+        adaptive = torch.searchsorted(self.frame_cdf, v.unsqueeze(-1)).squeeze(-1) - start
+        adaptive = torch.clamp(adaptive, min=0)
+        adaptive = torch.minimum(adaptive, L - 2)
+        use_adaptive = (torch.rand(n, device=dev) < self.frac) & (mass > 0)
+        frame = torch.where(use_adaptive, adaptive, uniform)
+        return clip, frame
+
+    def entropy(self) -> torch.Tensor:
+        """Normalized entropy of the clip distribution (1 = uniform)."""
+        p = self.clip_prob
+        return -(p * torch.log(p.clamp(min=1e-12))).sum() / max(math.log(self.lib.num_clips), 1e-12)
+
+    def state_dict(self) -> dict:
+        self.refresh()
+        return {k: getattr(self, k).cpu() for k in ["clip_fail", "frame_fail", "attempts", "completions", "failures"]}
+
+    def load_state_dict(self, sd: dict):
+        for k, v in sd.items():
+            if getattr(self, k).shape != v.shape:
+                raise SystemExit("error: resume: the motion library differs from the checkpoint's (sampler state)")
+            getattr(self, k).copy_(v)
+        self.refresh()
+
+    def write_csv(self, path: Path):
+        """Per-clip statistics for users: failure EMA, completion rate, attempts, sampling probability."""
+        self.refresh()
+        rows = zip(self.lib.names, self.lib.clip_len.tolist(), self.clip_fail.tolist(), self.attempts.tolist(),
+                   self.completions.tolist(), self.failures.tolist(), self.clip_prob.tolist())
+        tmp = path.with_suffix(".tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["clip", "frames", "failure_ema", "attempts", "completions", "failures", "completion_rate",
+                        "sampling_prob"])
+            for name, L, fe, a, c, fl, p in rows:
+                w.writerow([name, L, f"{fe:.6g}", int(a), int(c), int(fl), f"{c / a if a else 0.0:.4f}", f"{p:.6g}"])
+        os.replace(tmp, path)
+
+
+# ======================================================================================================
+# REWARD TERMS (paper's reward table; every term is multiplied by its weight and the control dt 0.02)
+# ======================================================================================================
+def base_pos_tracking(pelvis_pos, ref_pelvis_pos, sigma=0.3):
+    """exp(-||p_b - p^_b||^2 / sigma^2), world frame."""
+    return torch.exp(-((pelvis_pos - ref_pelvis_pos) ** 2).sum(-1) / sigma**2)
+
+
+def base_ori_tracking(pelvis_quat, ref_pelvis_quat, sigma=0.4):
+    """exp(-angle(R^_b^T R_b)^2 / sigma^2)."""
+    return torch.exp(-quat_angle(quat_mul(quat_conj(ref_pelvis_quat), pelvis_quat)) ** 2 / sigma**2)
+
+
+def body_pos_tracking(body_pos, ref_body_pos, sigma=0.3):
+    """exp(-mean_k ||p_k - p^_k||^2 / sigma^2) over the 13 tracked bodies (reference moved to the robot)."""
+    return torch.exp(-((body_pos - ref_body_pos) ** 2).sum(-1).mean(-1) / sigma**2)
+
+
+def body_ori_tracking(body_quat, ref_body_quat, sigma=0.4):
+    """exp(-mean_k angle(R^_k^T R_k)^2 / sigma^2)."""
+    return torch.exp(-(quat_angle(quat_mul(quat_conj(ref_body_quat), body_quat)) ** 2).mean(-1) / sigma**2)
+
+
+def body_lin_vel_tracking(body_lin_vel, ref_body_lin_vel, sigma=1.0):
+    """exp(-mean_k ||v_k - v^_k||^2 / sigma^2)."""
+    return torch.exp(-((body_lin_vel - ref_body_lin_vel) ** 2).sum(-1).mean(-1) / sigma**2)
+
+
+def body_ang_vel_tracking(body_ang_vel, ref_body_ang_vel, sigma=3.14):
+    """exp(-mean_k ||w_k - w^_k||^2 / sigma^2)."""
+    return torch.exp(-((body_ang_vel - ref_body_ang_vel) ** 2).sum(-1).mean(-1) / sigma**2)
+
+
+def joint_pos_tracking(q, ref_q, sigma=0.3):
+    """exp(-mean_j (q_j - q^_j)^2 / sigma^2)."""
+    return torch.exp(-((q - ref_q) ** 2).mean(-1) / sigma**2)
+
+
+def joint_vel_tracking(qd, ref_qd, sigma=2.0):
+    """exp(-mean_j (qd_j - qd^_j)^2 / sigma^2)."""
+    return torch.exp(-((qd - ref_qd) ** 2).mean(-1) / sigma**2)
+
+
+def excess_foot_force(foot_force_z, limit=300.0):
+    """sum_f max(0, |F_z,f| - 300 N)."""
+    return torch.clamp(foot_force_z.abs() - limit, min=0.0).sum(-1)
+
+
+def foot_slip(foot_force_z, foot_vel_xy, threshold=5.0):
+    """sum over feet with |F_z,f| > 5 N of sqrt(||v_f,xy||)."""
+    contact = (foot_force_z.abs() > threshold).float()
+    return (contact * torch.sqrt(foot_vel_xy.norm(dim=-1) + 1e-12)).sum(-1)
+
+
+def action_rate(action, last_action):
+    """||a_t - a_{t-1}||^2."""
+    return ((action - last_action) ** 2).sum(-1)
+
+
+def joint_limits(q, soft_lo, soft_hi):
+    """sum_j of the violation of the soft limits (90 % of the joint range, centred)."""
+    return (torch.clamp(soft_lo - q, min=0.0) + torch.clamp(q - soft_hi, min=0.0)).sum(-1)
+
+
+REWARD_WEIGHTS = {"base_pos_tracking": 0.5, "base_ori_tracking": 0.5, "body_pos_tracking": 1.0,
+                  "body_ori_tracking": 1.0, "body_lin_vel_tracking": 1.0, "body_ang_vel_tracking": 1.0,
+                  "joint_pos_tracking": 1.0, "joint_vel_tracking": 0.5, "excess_foot_force": -5e-4,
+                  "foot_slip": -0.1, "action_rate": -0.1, "joint_limits": -10.0}
+TRACKING_TERMS = [k for k, w in REWARD_WEIGHTS.items() if w > 0]
+
+# Warp overflow bits that mean dropped contacts / constraint rows (the world is reset and counted) vs the
+# solver's iteration limits (counted only: the step is still valid, merely less converged)
+BUFFER_OVERFLOW = 0b110111111  # NEFC, NJMAX_NNZ, BROADPHASE, NARROWPHASE, CCD, HFIELD, NVMAX, EPA_HORIZON
+SOLVER_LIMIT = 0b11 << 9  # ITERATIONS, LS_ITERATIONS
+
+# terminations (issue 3): thresholds
+PELVIS_HEIGHT_ERR, GRAVITY_Z_ERR, EE_HEIGHT_ERR = 0.25, 0.8, 0.25
+
+
+# ======================================================================================================
+# ENVIRONMENT: batched G1 tracking on MuJoCo Warp, torch views of the Warp arrays
+# ======================================================================================================
+class TrackingEnv:
+    """num_envs G1 robots tracking clips of the motion library. One control step (50 Hz) = 4 physics
+    substeps (CUDA graph on GPU). All state lives on the device; no Python loop over environments."""
+
+    def __init__(self, args: Args, lib: Optional[MotionLibrary] = None, sampler: Optional[AdaptiveSampler] = None):
+        import warp as wp
+        wp.config.quiet = True  # no banner
+        if hasattr(wp, "LOG_WARNING"):
+            wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
+        import mujoco_warp as mjw
+        self.wp, self.mjw = wp, mjw
+        self.args = args
+        self.N = N = args.num_envs
+        self.device = dev = torch.device(args.device)
+        self.cuda = dev.type == "cuda"
+        self.wp_device = f"cuda:{dev.index or 0}" if self.cuda else "cpu"
+        wp.set_device(self.wp_device)
+        if self.cuda:  # one stream shared by torch and Warp
+            torch.cuda.set_device(dev)
+            torch.cuda.set_stream(torch.cuda.ExternalStream(wp.get_stream(self.wp_device).cuda_stream))
+
+        # ---- model with the selected actuation profile (eqs. 7-8) ----
+        self.mjm = mjm = load_model(args.actuation)
+        self.profile = actuation_profile(args.actuation)
+        body_names = [mjm.body(i).name for i in range(mjm.nbody)]
+        self.lib = lib if lib is not None else MotionLibrary(args.motions, body_names[1:], str(dev))
+        self.sampler = sampler if sampler is not None else AdaptiveSampler(self.lib)
+        self.tracked_ids = torch.tensor([body_names.index(n) for n in TRACKED_BODIES], device=dev)
+        self.feet_ids = [body_names.index(n) for n in FEET]
+        self.ee_idx = torch.tensor([TRACKED_BODIES.index(n) for n in EE_BODIES], device=dev)  # into the 13
+        self.eval_idx = torch.tensor([TRACKED_BODIES.index(n) for n in EVAL_BODIES], device=dev)
+        self.feet_idx = torch.tensor([TRACKED_BODIES.index(n) for n in FEET], device=dev)
+
+        # per-world parameters (DR table): foot-ground friction, torso COM offset
+        self.m = m = mjw.put_model(mjm, batch_sizes={"geom_friction": N, "body_ipos": N})
+        m.opt.warn_overflow = 0  # overflows are counted per world and logged, not printed by the kernels
+        self.d = d = mjw.make_data(mjm, nworld=N, nconmax=args.nconmax, njmax=args.njmax)
+        foot_geoms = [g for g in range(mjm.ngeom)  # the 14 collision capsules of the two ankle-roll links
+                      if mjm.geom_bodyid[g] in self.feet_ids and mjm.geom_contype[g] + mjm.geom_conaffinity[g] > 0]
+        geom_foot = torch.full((mjm.ngeom,), -1, dtype=torch.long)
+        for g in foot_geoms:
+            geom_foot[g] = self.feet_ids.index(int(mjm.geom_bodyid[g]))
+        self.geom_foot = geom_foot.to(dev)
+        self.foot_geoms = torch.tensor(foot_geoms, device=dev)
+        self.torso_id = body_names.index("torso_link")
+
+        # ---- torch zero-copy views of the Warp arrays ----
+        T = wp.to_torch
+        self.qpos, self.qvel, self.ctrl = T(d.qpos), T(d.qvel), T(d.ctrl)  # (N, 36) (N, 35) (N, 29)
+        self.xpos, self.xquat, self.cvel = T(d.xpos), T(d.xquat), T(d.cvel)  # (N, 31, 3) (N, 31, 4) (N, 31, 6)
+        self.subtree_com, self.xfrc = T(d.subtree_com), T(d.xfrc_applied)  # (N, 31, 3) (N, 31, 6)
+        self.xaxis, self.xanchor, self.qfrc_bias = T(d.xaxis), T(d.xanchor), T(d.qfrc_bias)
+        self.con_geom, self.con_world = T(d.contact.geom), T(d.contact.worldid)  # (Cmax, 2) (Cmax,)
+        self.con_efc, self.con_frame = T(d.contact.efc_address), T(d.contact.frame)  # (Cmax, k) (Cmax, 3, 3)
+        self.con_friction = T(d.contact.friction)  # (Cmax, 5)
+        self.efc_force, self.nacon, self.overflow = T(d.efc.force), T(d.nacon), T(d.overflow)
+        self.geom_friction, self.body_ipos = T(m.geom_friction), T(m.body_ipos)  # (N, ngeom, 3) (N, nbody, 3)
+        self.qacc_warmstart = T(d.qacc_warmstart)  # (N, 35) solver warm start, cleared at reset
+        self.xipos = T(d.xipos)  # (N, 31, 3) body COM positions
+
+        # ---- constants on the device ----
+        f32 = dict(device=dev, dtype=torch.float32)
+        self.q_nom = torch.tensor(DEFAULT_JOINT_POS, **f32)
+        self.action_scale = torch.tensor(self.profile["action_scale"], **f32)
+        self.effort = torch.tensor(self.profile["effort_limit"], **f32)
+        rng = torch.tensor(mjm.jnt_range[1:], **f32)  # (29, 2)
+        mid, half = rng.mean(-1), 0.5 * (rng[:, 1] - rng[:, 0])
+        self.q_lo, self.q_hi = rng[:, 0], rng[:, 1]
+        self.soft_lo, self.soft_hi = mid - 0.9 * half, mid + 0.9 * half
+        lay = obs_layout(args.ref_vel, args.history)
+        self.command_dim, self.block_dim, self.obs_dim = lay["command_dim"], lay["block_dim"], lay["obs_dim"]
+        self.critic_dim, self.layout = lay["critic_dim"], lay["obs_layout"]
+        self.H = args.history
+        self.max_episode_steps = int(round(args.max_episode_s / CONTROL_DT))
+        self.gravity_w = torch.tensor([0.0, 0.0, -1.0], **f32)
+        # noise ranges of the current block (DR table), in block order
+        noise = torch.zeros(self.block_dim, **f32)
+        c = self.command_dim
+        noise[c:c + 3], noise[c + 3:c + 6], noise[c + 6:c + 35], noise[c + 35:c + 64] = 0.2, 0.05, 0.01, 1.5
+        self.noise_scale = noise if args.domain_rand else torch.zeros_like(noise)
+
+        # ---- per-env state ----
+        self.clip = torch.zeros(N, dtype=torch.long, device=dev)
+        self.frame = torch.zeros(N, dtype=torch.long, device=dev)  # frame inside the clip
+        self.episode_step = torch.zeros(N, dtype=torch.long, device=dev)
+        self.last_action = torch.zeros(N, 29, **f32)
+        self.history_buf = torch.zeros(N, max(self.H, 1), self.block_dim, **f32)  # b_{t-H} .. b_{t-1}
+        self.cur_block = torch.zeros(N, self.block_dim, **f32)  # b_t of the latest observation
+        self.push_timer = torch.zeros(N, **f32)
+        self.friction = torch.full((N,), 0.6, **f32)
+        self.foot_force = torch.zeros(N, 2, 3, **f32)  # world-frame contact force on each foot
+        # hand-force state (FALCON-style events)
+        self.hf_time = torch.full((N,), 1e9, **f32)
+        self.hf_dur = torch.ones(N, **f32)
+        self.hf_cool = torch.zeros(N, **f32)
+        self.hf_side = torch.zeros(N, dtype=torch.long, device=dev)
+        self.hf_dir = torch.zeros(N, 3, **f32)
+        self.hf_offset = torch.zeros(N, 3, **f32)
+        self.hf_frac = torch.zeros(N, **f32)
+        self.hf_force = torch.zeros(N, 3, **f32)  # the force applied this step (world)
+        self.hand_ids = torch.tensor([body_names.index(f"{s}_wrist_yaw_link") for s in ("left", "right")], device=dev)
+        palm = [mjm.site_pos[mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SITE, s)] for s in ("left_palm", "right_palm")]
+        self.palm_local = torch.tensor(np.array(palm), **f32)  # (2, 3) in the wrist-yaw link frame
+        chain = ["waist_yaw", "waist_roll", "waist_pitch", "shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow",
+                 "wrist_roll", "wrist_pitch", "wrist_yaw"]
+        self.arm_joints = torch.tensor([[JOINT_NAMES.index((n if n.startswith("waist") else f"{s}_{n}") + "_joint")
+                                         for n in chain] for s in ("left", "right")], device=dev)  # (2, 10)
+
+        # ---- statistics accumulated on the device, read at logging time ----
+        self.stat_names = ["episodes", "episode_len", "fail_pelvis_height", "fail_gravity", "fail_ee_height",
+                           "timeout_clip_end", "timeout_max_len", "nan_reset", "overflow_worlds", "solver_iter_limit",
+                           "steps",
+                           "e_base_p", "e_base_R", "e_bodies_p", "e_bodies_R", "e_q", "e_qd", "max_nacon"]
+        self.stats = torch.zeros(len(self.stat_names), dtype=torch.float64, device=dev)
+        self.ep_terms = torch.zeros(N, len(REWARD_WEIGHTS), **f32)
+        self.stat_terms = torch.zeros(len(REWARD_WEIGHTS), dtype=torch.float64, device=dev)
+        self.timing = None  # dict name -> seconds, only in --benchmark mode
+        self._num_envs_t, self._zero_t = torch.tensor(float(N), device=dev), torch.zeros((), device=dev)
+        # ranges (issue 3 / DR table) as device constants: no host-to-device copy inside the step
+        self._range = {"reset_pos": torch.tensor([0.05, 0.05, 0.01], **f32),
+                       "reset_rpy": torch.tensor([0.1, 0.1, 0.2], **f32),
+                       "push": torch.tensor([0.5, 0.5, 0.2, 0.52, 0.52, 0.78], **f32)}
+        self._contact_ids = torch.arange(self.con_geom.shape[0], device=dev)
+        self._env_ids = torch.arange(N, device=dev)
+        self._rows4 = torch.arange(4, device=dev)
+
+        # ---- domain randomization at start-up: friction, torso COM (DR table) ----
+        self._randomize_model()
+        # ---- physics: warm up (loads the kernels), then capture CUDA graphs ----
+        self.graph_physics = self.graph_kin = None
+        self._physics()
+        if self.cuda:
+            import gc
+            gc.disable()
+            try:
+                with wp.ScopedCapture(device=self.wp_device) as cap:
+                    self._physics()
+                self.graph_physics = cap.graph
+                with wp.ScopedCapture(device=self.wp_device) as cap:
+                    self._kinematics()
+                self.graph_kin = cap.graph
+            finally:
+                gc.enable()
+        self.reset()
+
+    # ------------------------------------------------------------------ physics
+    def _kinematics(self):
+        """Positions, COM frames and velocities of the current qpos/qvel (observations and rewards read them)."""
+        self.mjw.kinematics(self.m, self.d)
+        self.mjw.com_pos(self.m, self.d)
+        self.mjw.com_vel(self.m, self.d)
+
+    def _physics(self):
+        for _ in range(DECIMATION):
+            self.mjw.step(self.m, self.d)
+        self._kinematics()  # make xpos/cvel consistent with the final qpos/qvel
+
+    def physics(self):
+        """4 substeps (one control step); a graph launch on GPU."""
+        if self.graph_physics is not None:
+            self.wp.capture_launch(self.graph_physics)
+        else:
+            self._physics()
+
+    def kinematics(self):
+        if self.graph_kin is not None:
+            self.wp.capture_launch(self.graph_kin)
+        else:
+            self._kinematics()
+
+    def _randomize_model(self):
+        N, dev = self.N, self.device
+        if self.args.domain_rand:
+            self.friction = 0.3 + 0.9 * torch.rand(N, device=dev)
+            com = (torch.rand(N, 3, device=dev) * 2 - 1) * torch.tensor([0.025, 0.05, 0.05], device=dev)
+        else:
+            self.friction = torch.full((N,), 0.6, device=dev)
+            com = torch.zeros(N, 3, device=dev)
+        # foot capsules have priority 1, so their friction is the contact's
+        self.geom_friction[:, self.foot_geoms, 0] = self.friction[:, None]
+        ipos0 = torch.tensor(self.mjm.body_ipos[self.torso_id], device=dev, dtype=torch.float32)
+        self.body_ipos[:, self.torso_id] = ipos0 + com
+        # (set_const is not re-run: derived constants such as invweight only tune the solver). The COM offset is
+        # drawn once per env at start-up; the friction again at every reset (_reset_mask).
+
+    def _tick(self, name):
+        """Benchmark-only timing split (synchronizes; never in training)."""
+        if self.timing is not None:
+            if self.cuda:
+                torch.cuda.synchronize()
+            now = time.perf_counter()
+            self.timing[name] = self.timing.get(name, 0.0) + now - self._t_last
+            self._t_last = now
+
+    # ------------------------------------------------------------------ reference at the current frames
+    def reference(self, clip=None, frame=None) -> dict:
+        """Reference state at (clip, frame) (default: every env's current frame)."""
+        clip = self.clip if clip is None else clip
+        frame = self.frame if frame is None else frame
+        g = self.lib.clip_start[clip] + frame
+        return self.lib.frames(g)  # q, qd (N, 29); bodies (N, 14, .), 0 = pelvis (exact fp32), 1.. = tracked
+
+    def robot_state(self) -> dict:
+        """Robot pelvis, tracked bodies (positions, orientations, origin velocities), joints."""
+        ids = self.tracked_ids
+        w = self.cvel[:, ids, 0:3]  # (N, 13, 3) world angular velocity
+        v_com = self.cvel[:, ids, 3:6]  # linear velocity at the subtree COM of the root (pelvis)
+        v = v_com + torch.cross(w, self.xpos[:, ids] - self.subtree_com[:, 1:2], dim=-1)  # at the body origins
+        return {"pelvis_pos": self.qpos[:, 0:3], "pelvis_quat": self.qpos[:, 3:7], "lin_vel_w": self.qvel[:, 0:3],
+                "ang_vel_b": self.qvel[:, 3:6], "q": self.qpos[:, 7:], "qd": self.qvel[:, 6:],
+                "body_pos": self.xpos[:, ids], "body_quat": self.xquat[:, ids], "body_lin_vel": v, "body_ang_vel": w}
+
+    @staticmethod
+    def reference_moved_to_robot(ref: dict, pelvis_pos, pelvis_quat) -> dict:
+        """BeyondMimic's convention: the reference bodies relative to the ref pelvis, placed at the robot pelvis'
+        planar position and the reference height, rotated by the pelvis yaw difference."""
+        dyaw = yaw_quat(quat_mul(pelvis_quat, quat_conj(ref["quat"][:, 0])))  # (N, 4)
+        anchor = torch.cat([pelvis_pos[:, :2], ref["pos"][:, 0, 2:3]], -1)  # (N, 3)
+        dy = dyaw[:, None].expand(-1, 13, -1)
+        return {"pos": anchor[:, None] + quat_apply(dy, ref["pos"][:, 1:] - ref["pos"][:, :1]),
+                "quat": quat_mul(dy, ref["quat"][:, 1:]), "lin_vel": quat_apply(dy, ref["lin_vel"][:, 1:]),
+                "ang_vel": quat_apply(dy, ref["ang_vel"][:, 1:])}
+
+    # ------------------------------------------------------------------ observations (eqs. 1-3)
+    def motion_command(self, ref: Optional[dict] = None) -> torch.Tensor:
+        """c_t (N, 64 | 35): q^, [q^dot], ref pelvis v_xy and w_z in the ref pelvis frame, height, roll, pitch."""
+        ref = self.reference() if ref is None else ref
+        qr = ref["quat"][:, 0]
+        v = quat_apply_inv(qr, ref["lin_vel"][:, 0])
+        w = quat_apply_inv(qr, ref["ang_vel"][:, 0])
+        roll, pitch = roll_pitch(qr)
+        parts = [ref["q"]] + ([ref["qd"]] if self.args.ref_vel else []) + [
+            v[:, :2], w[:, 2:3], ref["pos"][:, 0, 2:3], roll[:, None], pitch[:, None]]
+        return torch.cat(parts, -1)
+
+    def proprioception(self) -> torch.Tensor:
+        """p_t (N, 93): base angular velocity (pelvis frame), projected gravity, q - q_nom, qd, last action."""
+        grav = quat_apply_inv(self.qpos[:, 3:7], self.gravity_w.expand(self.N, 3))
+        q, qd = self.qpos[:, 7:], self.qvel[:, 6:]
+        return torch.cat([self.qvel[:, 3:6], grav, q - self.q_nom, qd, self.last_action], -1)
+
+    def foot_contact_forces(self) -> torch.Tensor:
+        """(N, 2, 3) world-frame contact force on each foot, decoded from the pyramidal efc forces of the
+        contacts with the ankle-roll geoms (condim 3: 4 rows, f_n = sum, f_t_i = (f_2i - f_2i+1) mu_i)."""
+        n_all = self.con_geom.shape[0]
+        valid = self._contact_ids < self.nacon[0]
+        foot = torch.maximum(self.geom_foot[self.con_geom[:, 0].long()], self.geom_foot[self.con_geom[:, 1].long()])
+        adr = self.con_efc[:, 0].long()
+        valid = valid & (foot >= 0) & (adr >= 0)
+        world = self.con_world.long().clamp(0, self.N - 1)
+        rows = (adr.clamp(min=0)[:, None] + self._rows4).clamp(max=self.efc_force.shape[1] - 1)
+        f = self.efc_force[world[:, None], rows]  # (Cmax, 4)
+        fn = f.sum(-1)
+        t1 = (f[:, 0] - f[:, 1]) * self.con_friction[:, 0]
+        t2 = (f[:, 2] - f[:, 3]) * self.con_friction[:, 1]
+        fr = self.con_frame  # rows: normal, tangent1, tangent2
+        F = fn[:, None] * fr[:, 0] + t1[:, None] * fr[:, 1] + t2[:, None] * fr[:, 2]
+        F = F * valid[:, None].float()
+        out = torch.zeros(self.N * 2, 3, device=self.device)
+        out.index_add_(0, world * 2 + foot.clamp(min=0), F)
+        return out.view(self.N, 2, 3)
+
+    def privileged(self) -> torch.Tensor:
+        """(N, 132): base lin vel (pelvis frame) 3, ref pelvis pos 3 and rot6d 6 in the robot pelvis frame, 13
+        tracked body positions 39 and rot6d 78 in the robot pelvis frame, foot contacts 2, foot friction 1."""
+        ref = self.reference()
+        pq, pp = self.qpos[:, 3:7], self.qpos[:, 0:3]
+        Rp = quat_to_mat(pq)  # (N, 3, 3)
+        RpT = Rp.transpose(-1, -2)
+        v_b = quat_apply_inv(pq, self.qvel[:, 0:3])
+        ref_p = quat_apply_inv(pq, ref["pos"][:, 0] - pp)
+        ref_R = rot6d(RpT @ quat_to_mat(ref["quat"][:, 0]))
+        bp = (RpT[:, None] @ (self.xpos[:, self.tracked_ids] - pp[:, None])[..., None]).squeeze(-1)  # (N, 13, 3)
+        bR = rot6d(RpT[:, None] @ quat_to_mat(self.xquat[:, self.tracked_ids]))  # (N, 13, 6)
+        contact = (self.foot_force[:, :, 2].abs() > 1.0).float()
+        return torch.cat([v_b, ref_p, ref_R, bp.flatten(1), bR.flatten(1), contact, self.friction[:, None]], -1)
+
+    def current_block(self) -> torch.Tensor:
+        """Noise-free block b_t = [c_t, p_t] (N, block_dim)."""
+        return torch.cat([self.motion_command(), self.proprioception()], -1)
+
+    def assemble(self, block: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Actor input [noisy b_t, history] (N, obs_dim) and critic input [b_t, history, privileged]
+        (N, critic_dim); history_buf holds b_{t-H} .. b_{t-1}, oldest first."""
+        noisy = block + self.noise_scale * (2 * torch.rand_like(block) - 1)
+        hist = [self.history_buf.flatten(1)] if self.H > 0 else []
+        return torch.cat([noisy] + hist, -1), torch.cat([block] + hist + [self.privileged()], -1)
+
+    def observations(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Current noise-free block b_t, actor input, critic input (no side effects)."""
+        block = self.current_block()
+        return (block, *self.assemble(block))
+
+    # ------------------------------------------------------------------ reward (reward table)
+    def tracking_context(self) -> tuple[dict, dict, dict]:
+        """(reference, robot state, reference moved to the robot) at the current frames: shared by the reward,
+        the tracking errors and the terminations of one step."""
+        ref, rs = self.reference(), self.robot_state()
+        return ref, rs, self.reference_moved_to_robot(ref, rs["pelvis_pos"], rs["pelvis_quat"])
+
+    def reward_terms(self, action: Optional[torch.Tensor] = None, ctx=None) -> dict[str, torch.Tensor]:
+        """Unweighted reward terms (N,) of the current state against the reference at the current frames."""
+        ref, rs, mv = self.tracking_context() if ctx is None else ctx
+        action = self.last_action if action is None else action
+        fz = self.foot_force[:, :, 2]
+        foot_v = rs["body_lin_vel"][:, self.feet_idx, :2]
+        return {
+            "base_pos_tracking": base_pos_tracking(rs["pelvis_pos"], ref["pos"][:, 0]),
+            "base_ori_tracking": base_ori_tracking(rs["pelvis_quat"], ref["quat"][:, 0]),
+            "body_pos_tracking": body_pos_tracking(rs["body_pos"], mv["pos"]),
+            "body_ori_tracking": body_ori_tracking(rs["body_quat"], mv["quat"]),
+            "body_lin_vel_tracking": body_lin_vel_tracking(rs["body_lin_vel"], mv["lin_vel"]),
+            "body_ang_vel_tracking": body_ang_vel_tracking(rs["body_ang_vel"], mv["ang_vel"]),
+            "joint_pos_tracking": joint_pos_tracking(rs["q"], ref["q"]),
+            "joint_vel_tracking": joint_vel_tracking(rs["qd"], ref["qd"]),
+            "excess_foot_force": excess_foot_force(fz),
+            "foot_slip": foot_slip(fz, foot_v),
+            "action_rate": action_rate(action, self.last_action),
+            "joint_limits": joint_limits(rs["q"], self.soft_lo, self.soft_hi),
+        }
+
+    def tracking_errors(self, ctx=None) -> torch.Tensor:
+        """The six evaluation metrics per env (N, 6): e_base_p, e_base_R, e_bodies_p, e_bodies_R (9 eval bodies,
+        reference moved to the robot), e_q, e_qd (mean absolute joint errors)."""
+        ref, rs, mv = self.tracking_context() if ctx is None else ctx
+        e = self.eval_idx
+        return torch.stack([
+            (rs["pelvis_pos"] - ref["pos"][:, 0]).norm(dim=-1),
+            quat_angle(quat_mul(quat_conj(ref["quat"][:, 0]), rs["pelvis_quat"])),
+            (rs["body_pos"][:, e] - mv["pos"][:, e]).norm(dim=-1).mean(-1),
+            quat_angle(quat_mul(quat_conj(mv["quat"][:, e]), rs["body_quat"][:, e])).mean(-1),
+            (rs["q"] - ref["q"]).abs().mean(-1), (rs["qd"] - ref["qd"]).abs().mean(-1)], -1)
+
+    # ------------------------------------------------------------------ terminations
+    def terminations(self, ctx=None) -> dict[str, torch.Tensor]:
+        """Failure conditions (N,) bool: pelvis height error > 0.25 m, projected-gravity z difference > 0.8,
+        height error of an ankle-roll or wrist-yaw link > 0.25 m."""
+        ref = self.reference() if ctx is None else ctx[0]
+        pq = self.qpos[:, 3:7]
+        g_robot = quat_apply_inv(pq, self.gravity_w.expand(self.N, 3))[:, 2]
+        g_ref = quat_apply_inv(ref["quat"][:, 0], self.gravity_w.expand(self.N, 3))[:, 2]
+        ee_z = self.xpos[:, self.tracked_ids[self.ee_idx], 2]
+        ee_ref_z = ref["pos"][:, 1:][:, self.ee_idx, 2]
+        return {"fail_pelvis_height": (self.qpos[:, 2] - ref["pos"][:, 0, 2]).abs() > PELVIS_HEIGHT_ERR,
+                "fail_gravity": (g_robot - g_ref).abs() > GRAVITY_Z_ERR,
+                "fail_ee_height": ((ee_z - ee_ref_z).abs() > EE_HEIGHT_ERR).any(-1)}
+
+    # ------------------------------------------------------------------ actions (eqs. 4-6)
+    def joint_targets(self, action: torch.Tensor) -> torch.Tensor:
+        """residual: q_target = q^_t + alpha a (eq. 4); otherwise q_nom + alpha a (eq. 5)."""
+        origin = self.reference()["q"] if self.args.residual else self.q_nom
+        return origin + self.action_scale * action
+
+    # ------------------------------------------------------------------ reset (reference state + perturbation)
+    def reset(self, ids: Optional[torch.Tensor] = None):
+        """Reset the envs of a bool mask (N,) or an index tensor (default all) to the reference state at a
+        sampled (clip, phase), perturbed: root xy +-0.05, z +-0.01, roll/pitch +-0.1, yaw +-0.2, root velocities
+        (push ranges), joints +-0.1 clipped to the limits."""
+        N, dev = self.N, self.device
+        if ids is None:
+            mask = torch.ones(N, dtype=torch.bool, device=dev)
+        elif ids.dtype == torch.bool:
+            mask = ids
+        else:
+            mask = torch.zeros(N, dtype=torch.bool, device=dev)
+            mask[ids] = True
+        self._reset_mask(mask)
+        self.kinematics()
+        self._fill_history(mask)
+
+    def _fill_history(self, mask: torch.Tensor) -> torch.Tensor:
+        """The current (noise-free) block b_t becomes cur_block for every env (it joins the history at the next
+        step); reset envs get their whole history filled with it. Returns the current block."""
+        block = self.current_block()
+        self.history_buf.copy_(torch.where(mask[:, None, None], block[:, None], self.history_buf))
+        self.cur_block.copy_(block)
+        return block
+
+    def _reset_mask(self, mask: torch.Tensor):
+        """Branch-free reset of the masked worlds (no host sync): everything is sampled for all envs and
+        selected with torch.where."""
+        N, dev = self.N, self.device
+        m1, m2 = mask[:, None], mask[:, None, None]
+        clip, frame = self.sampler.sample(N)
+        self.clip.copy_(torch.where(mask, clip, self.clip))
+        self.frame.copy_(torch.where(mask, frame, self.frame))
+        self.sampler.attempts.index_add_(0, self.clip, mask.float())
+        self.episode_step.masked_fill_(mask, 0)
+        self.last_action.masked_fill_(m1, 0.0)
+        # (mjw.reset_data would do this too, but it rebuilds its kernels on the host at every call: ~10 ms)
+        self.qacc_warmstart.masked_fill_(m1, 0.0)
+        self.xfrc.masked_fill_(m2, 0.0)
+        ref = self.reference()
+        u = lambda *s: 2 * torch.rand(*s, device=dev) - 1  # noqa: E731
+        pos = ref["pos"][:, 0] + u(N, 3) * self._range["reset_pos"]
+        rpy = u(N, 3) * self._range["reset_rpy"]
+        quat = quat_mul(quat_from_euler(rpy[:, 0], rpy[:, 1], rpy[:, 2]), ref["quat"][:, 0])
+        lin = ref["lin_vel"][:, 0] + u(N, 3) * self._range["push"][:3]
+        ang = quat_apply_inv(quat, ref["ang_vel"][:, 0]) + u(N, 3) * self._range["push"][3:]
+        q = torch.clamp(ref["q"] + 0.1 * u(N, 29), self.q_lo, self.q_hi)
+        qpos = torch.cat([pos, quat, q], -1)
+        qvel = torch.cat([lin, ang, ref["qd"]], -1)
+        self.qpos.copy_(torch.where(m1, qpos, self.qpos))
+        self.qvel.copy_(torch.where(m1, qvel, self.qvel))
+        self.push_timer.copy_(torch.where(mask, 1.0 + 2.0 * torch.rand(N, device=dev), self.push_timer))
+        if self.args.domain_rand:  # foot-ground friction U(0.3, 1.2) redrawn per episode (written in place)
+            self.friction.copy_(torch.where(mask, 0.3 + 0.9 * torch.rand(N, device=dev), self.friction))
+            self.geom_friction[:, self.foot_geoms, 0] = self.friction[:, None]
+        self.hf_time.masked_fill_(mask, 1e9)  # a new hand-force event starts at the next step
+        self.hf_force.masked_fill_(m1, 0.0)
+        self.foot_force.masked_fill_(m2, 0.0)
+        self.ep_terms.masked_fill_(m1, 0.0)
+
+    def set_state_to_reference(self, mask: Optional[torch.Tensor] = None):
+        """Place the masked robots (default all) exactly on the reference of their current frame (no
+        perturbation), velocities included, and update the kinematics (tests, evaluation)."""
+        mask = torch.ones(self.N, dtype=torch.bool, device=self.device) if mask is None else mask
+        ref = self.reference()
+        qpos = torch.cat([ref["pos"][:, 0], ref["quat"][:, 0], ref["q"]], -1)
+        qvel = torch.cat([ref["lin_vel"][:, 0], quat_apply_inv(ref["quat"][:, 0], ref["ang_vel"][:, 0]), ref["qd"]], -1)
+        self.qpos.copy_(torch.where(mask[:, None], qpos, self.qpos))
+        self.qvel.copy_(torch.where(mask[:, None], qvel, self.qvel))
+        self.kinematics()
+
+    # ------------------------------------------------------------------ domain randomization (DR table)
+    def _push(self):
+        """Every U(1, 3) s add a root velocity: x, y +-0.5, z +-0.2 m/s; roll, pitch +-0.52, yaw +-0.78 rad/s."""
+        N, dev = self.N, self.device
+        self.push_timer -= CONTROL_DT
+        due = (self.push_timer <= 0)[:, None]
+        kick = (2 * torch.rand(N, 6, device=dev) - 1) * self._range["push"]
+        self.qvel[:, 0:6] += torch.where(due, kick, torch.zeros_like(kick))
+        self.push_timer.copy_(torch.where(due[:, 0], 1.0 + 2.0 * torch.rand(N, device=dev), self.push_timer))
+
+    def hand_force_point(self) -> torch.Tensor:
+        """(N, 3) world point of the current event: the palm point of the chosen wrist-yaw link + jitter."""
+        body = self.hand_ids[self.hf_side]
+        ar = self._env_ids
+        local = self.palm_local[self.hf_side] + self.hf_offset
+        return self.xpos[ar, body] + quat_apply(self.xquat[ar, body], local)
+
+    def feasible_force(self, point: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
+        """FALCON-style: the largest force f along `direction` at `point` whose resisting joint torques J^T F fit,
+        with the current gravity/bias torques, in the effort limits of the waist and that arm's joints:
+        f_max = min_j (tau_max_j - |bias_j|)_+ / |(a_j x (p - x_j)) . d|."""
+        ar = self._env_ids
+        joints = self.arm_joints[self.hf_side]  # (N, 10)
+        axis = self.xaxis[ar[:, None], joints + 1]  # (N, 10, 3) (joint 0 is the free joint)
+        anchor = self.xanchor[ar[:, None], joints + 1]
+        jt = (torch.cross(axis, point[:, None] - anchor, dim=-1) * direction[:, None]).sum(-1).abs()  # (N, 10)
+        bias = torch.nan_to_num(self.qfrc_bias[ar[:, None], joints + 6], nan=1e9)  # stale NaN after a reset: no force
+        margin = torch.clamp(self.effort[joints] - bias.abs(), min=0.0)
+        return (margin / (jt + 1e-6)).min(-1).values
+
+    def _hand_force(self):
+        """Events on one hand: duration U(0.5, 2) s, cooldown U(0, 0.5) s, trapezoid ramps (a quarter of the
+        duration each), a fraction U(0.05, 0.25) of the feasible force, capped at 20 N; through xfrc_applied as
+        the force at the point (force and moment about the body COM)."""
+        N, dev = self.N, self.device
+        self.hf_time += CONTROL_DT
+        new = self.hf_time >= self.hf_dur + self.hf_cool
+        d = torch.randn(N, 3, device=dev)
+        d = d / d.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+        self.hf_time.copy_(torch.where(new, torch.zeros_like(self.hf_time), self.hf_time))
+        self.hf_dur.copy_(torch.where(new, 0.5 + 1.5 * torch.rand(N, device=dev), self.hf_dur))
+        self.hf_cool.copy_(torch.where(new, 0.5 * torch.rand(N, device=dev), self.hf_cool))
+        self.hf_side.copy_(torch.where(new, torch.randint(0, 2, (N,), device=dev), self.hf_side))
+        self.hf_dir.copy_(torch.where(new[:, None], d, self.hf_dir))
+        self.hf_offset.copy_(torch.where(new[:, None], 0.02 * (2 * torch.rand(N, 3, device=dev) - 1), self.hf_offset))
+        self.hf_frac.copy_(torch.where(new, 0.05 + 0.2 * torch.rand(N, device=dev), self.hf_frac))
+        t, dur = self.hf_time, self.hf_dur
+        ramp = torch.clamp(torch.minimum(t, dur - t) / (0.25 * dur), 0.0, 1.0)
+        point = self.hand_force_point()
+        mag = ramp * torch.clamp(self.hf_frac * self.feasible_force(point, self.hf_dir), max=20.0)
+        F = mag[:, None] * self.hf_dir
+        self.hf_force.copy_(F)
+        ar = self._env_ids
+        body = self.hand_ids[self.hf_side]
+        xipos = self.xipos[ar, body]
+        wrench = torch.cat([F, torch.cross(point - xipos, F, dim=-1)], -1)
+        self.xfrc.zero_()
+        self.xfrc[ar, body] = wrench
+
+    # ------------------------------------------------------------------ one control step
+    def step(self, action: torch.Tensor):
+        """Apply a (N, 29), advance 4 substeps, compute reward / terminations, reset done envs.
+        Returns obs (N, obs_dim), critic_obs (N, critic_dim), reward (N,), terminated (N,), truncated (N,),
+        terminal_critic_obs (N, critic_dim) (the critic input of the state before reset, for time-out bootstraps)."""
+        if self.timing is not None:
+            self._t_last = time.perf_counter()
+        action = action.detach()
+        if self.H > 0:  # the block the policy acted on joins the history (b_{t-H+1} .. b_t for the next step)
+            self.history_buf.copy_(torch.cat([self.history_buf[:, 1:], self.cur_block[:, None]], 1))
+        self.ctrl.copy_(self.joint_targets(action))
+        if self.args.domain_rand:
+            self._push()
+        if self.args.hand_force:
+            self._hand_force()
+        self.overflow.zero_()  # Warp's bitmask is sticky: per control step here
+        self._tick("obs_reward_reset")
+        self.physics()
+        self._tick("physics")
+        self.frame += 1
+        self.episode_step += 1
+
+        # reward (each term x weight x control dt), on the new state vs the reference of the new frame
+        self.foot_force = self.foot_contact_forces()
+        ctx = self.tracking_context()
+        terms = self.reward_terms(action, ctx)
+        weighted = torch.stack([REWARD_WEIGHTS[k] * CONTROL_DT * v for k, v in terms.items()], -1)  # (N, 12)
+        reward = weighted.sum(-1)
+        self.ep_terms += weighted
+        self.last_action.copy_(action)
+
+        # terminations and time-outs
+        fails = self.terminations(ctx)
+        failed = fails["fail_pelvis_height"] | fails["fail_gravity"] | fails["fail_ee_height"]
+        nan = ~(torch.isfinite(self.qpos).all(-1) & torch.isfinite(self.qvel).all(-1)) | (self.qvel.abs() > 1e3).any(-1)
+        overflow = (self.overflow & BUFFER_OVERFLOW) != 0  # dropped contacts / constraint rows: wrong physics
+        bad = nan | overflow  # reset that world, no bootstrap, counted in the logs
+        clip_end = self.frame >= self.lib.clip_len[self.clip] - 1
+        max_len = self.episode_step >= self.max_episode_steps
+        failed = failed & ~bad
+        terminated = failed | bad
+        truncated = (clip_end | max_len) & ~terminated
+        done = terminated | truncated
+        reward = torch.where(bad, torch.zeros_like(reward), reward)
+        self.sampler.record_failures(self.clip, self.frame, failed)
+        self.sampler.completions.index_add_(0, self.clip, (clip_end & ~terminated).float())
+        errs = self.tracking_errors(ctx)
+        errs = torch.where(bad[:, None], torch.zeros_like(errs), errs)
+        donef = done.float()
+        self.stats += torch.stack([
+            donef.sum(), (donef * self.episode_step).sum(), (fails["fail_pelvis_height"] & ~bad).float().sum(),
+            (fails["fail_gravity"] & ~bad).float().sum(), (fails["fail_ee_height"] & ~bad).float().sum(),
+            (clip_end & truncated).float().sum(),
+            (max_len & ~clip_end & truncated).float().sum(), nan.float().sum(), overflow.float().sum(),
+            ((self.overflow & SOLVER_LIMIT) != 0).float().sum(),
+            self._num_envs_t, *errs.sum(0), self._zero_t]).double()
+        self.stats[-1] = torch.maximum(self.stats[-1], self.nacon[0].double() / self.N)
+        self.stat_terms += (donef[:, None] * self.ep_terms).sum(0).double()
+        self._tick("obs_reward_reset")
+
+        # critic input of the pre-reset state (bootstrap of time-outs), then reset, then the new observation
+        terminal_critic = self.assemble(self.current_block())[1]
+        self._tick("observation")
+        self._reset_mask(done)
+        self._tick("obs_reward_reset")
+        self.kinematics()
+        self._tick("physics")
+        block = self._fill_history(done)
+        obs, critic = self.assemble(block)
+        self._tick("observation")
+        return obs, critic, reward, terminated, truncated, terminal_critic
+
+    def read_stats(self) -> dict[str, float]:
+        """Host copy of the statistics since the last call (one sync; logging only), then cleared."""
+        s = dict(zip(self.stat_names, self.stats.tolist()))
+        t = self.stat_terms.tolist()
+        self.stats.zero_()
+        self.stat_terms.zero_()
+        n_ep, steps = max(s["episodes"], 1.0), max(s["steps"], 1.0)
+        out = {"episode/length_s": s["episode_len"] / n_ep * CONTROL_DT, "episode/count": s["episodes"],
+               "env/nan_resets": s["nan_reset"], "env/overflow_resets": s["overflow_worlds"],
+               "env/solver_iter_limit_frac": s["solver_iter_limit"] / steps,
+               "env/contacts_per_world": s["max_nacon"]}
+        for k in ["fail_pelvis_height", "fail_gravity", "fail_ee_height", "timeout_clip_end", "timeout_max_len"]:
+            out[f"termination/{k}"] = s[k] / n_ep
+        for k in ["e_base_p", "e_base_R", "e_bodies_p", "e_bodies_R", "e_q", "e_qd"]:
+            out[f"tracking/{k}"] = s[k] / steps
+        for k, v in zip(REWARD_WEIGHTS, t):
+            out[f"reward/{k}"] = v / n_ep
+        return out
+
+
+# ======================================================================================================
+# NETWORKS (SPEC "Actor network": Normalizer, HistoryEncoder, mlp, Actor copied verbatim)
+# ======================================================================================================
+class Normalizer(nn.Module):
+    """Running mean/std of the inputs (updated from rollouts); y = (x - mean) / (std + 1e-2)."""
+    def __init__(self, dim: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+    @torch.no_grad()
+    def update(self, x: torch.Tensor):  # x (N, dim)
+        n = x.shape[0]; batch_mean = x.mean(0); batch_var = x.var(0, unbiased=False)
+        total = self.count + n; w = n / total
+        delta = batch_mean - self.mean
+        self.mean += w * delta
+        self.var += w * (batch_var - self.var + (1 - w) * delta**2)  # exact parallel-variance merge
+        self.count.copy_(total)
+    def forward(self, x):
+        return (x - self.mean) / (self.var.sqrt() + 1e-2)
+
+class HistoryEncoder(nn.Module):
+    """1D temporal conv net over the H past blocks. The paper's text gives (48, 24) channels, kernels (6, 4),
+    strides (2, 2), which cannot process 10 steps; we follow the authors' code: Conv1d(block->64, k4, s2), ELU,
+    Conv1d(64->32, k2, s1), ELU, flatten, Linear->128, ELU (the released ONNX has exactly these shapes).
+    Works for any H >= 4 (H < 4 is refused by Args validation)."""
+    def __init__(self, block_dim: int, history: int):
+        super().__init__()
+        self.block_dim, self.history = block_dim, history
+        length1 = (history - 4) // 2 + 1
+        kernel2 = 2 if length1 >= 2 else 1  # H = 4, 5: one step left after the first conv
+        self.net = nn.Sequential(nn.Conv1d(block_dim, 64, 4, 2), nn.ELU(), nn.Conv1d(64, 32, kernel2, 1), nn.ELU(),
+                                 nn.Flatten(), nn.Linear(32 * (length1 - kernel2 + 1), 128), nn.ELU())
+    def forward(self, hist):  # (N, H*block) -> (N, 128)
+        return self.net(hist.view(-1, self.history, self.block_dim).transpose(1, 2))
+
+def mlp(inp: int, out: int) -> nn.Sequential:
+    """(512, 512, 256, 128) ELU MLP, LayerNorm on the last hidden layer."""
+    return nn.Sequential(nn.Linear(inp, 512), nn.ELU(), nn.Linear(512, 512), nn.ELU(), nn.Linear(512, 256), nn.ELU(),
+                         nn.Linear(256, 128), nn.LayerNorm(128), nn.ELU(), nn.Linear(128, out))
+
+class Actor(nn.Module):
+    def __init__(self, block_dim: int, history: int, num_actions: int = 29, init_std: float = 1.0):
+        super().__init__()
+        self.block_dim, self.history = block_dim, history
+        self.normalizer = Normalizer(block_dim * (1 + history))
+        self.encoder = HistoryEncoder(block_dim, history) if history > 0 else None
+        self.mlp = mlp(block_dim + (128 if history > 0 else 0), num_actions)
+        self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_std)))
+    def forward(self, obs):  # (N, obs_dim) -> action mean (N, 29)
+        x = self.normalizer(obs)
+        cur, hist = x[:, : self.block_dim], x[:, self.block_dim :]
+        if self.encoder is not None:
+            cur = torch.cat([cur, self.encoder(hist)], dim=-1)
+        return self.mlp(cur)
+
+
+class Critic(nn.Module):
+    """Value function on [noise-free actor input, privileged]: own normalizer, own history encoder, MLP on
+    [current block, privileged, history embedding] -> 1."""
+    def __init__(self, block_dim: int, history: int, privileged_dim: int = PRIVILEGED_DIM):
+        super().__init__()
+        self.block_dim, self.history = block_dim, history
+        self.hist_dim = block_dim * history
+        self.normalizer = Normalizer(block_dim * (1 + history) + privileged_dim)
+        self.encoder = HistoryEncoder(block_dim, history) if history > 0 else None
+        self.mlp = mlp(block_dim + privileged_dim + (128 if history > 0 else 0), 1)
+
+    def forward(self, obs):  # (N, critic_dim) -> (N,)
+        x = self.normalizer(obs)
+        b, h = self.block_dim, self.hist_dim
+        parts = [x[:, :b], x[:, b + h:]]
+        if self.encoder is not None:
+            parts.append(self.encoder(x[:, b:b + h]))
+        return self.mlp(torch.cat(parts, -1)).squeeze(-1)
+
+
+def layer_init(net: nn.Module, head_gain: float) -> nn.Module:
+    """CleanRL's initialization: orthogonal weights (gain sqrt 2) and zero biases for every hidden Linear/Conv1d,
+    gain `head_gain` for the output layer (0.01 for the policy mean: the residual policy starts by playing the
+    reference; 1.0 for the value). It keeps the hidden activations at unit scale: with PyTorch's default init
+    the features entering the LayerNorm shrink to ~0.08 std, the LayerNorm amplifies every Adam step ~13x, and
+    20 mini-batch steps at lr 1e-5 already move the policy by KL ~0.05 (measured), so the adaptive learning rate
+    collapses to its floor and the std never moves. With this init the same steps give KL ~3e-4."""
+    layers = [m for m in net.modules() if isinstance(m, (nn.Linear, nn.Conv1d))]
+    for m in layers:
+        nn.init.orthogonal_(m.weight, math.sqrt(2))
+        nn.init.zeros_(m.bias)
+    nn.init.orthogonal_(net.mlp[-1].weight, head_gain)
+    return net
+
+
+# ======================================================================================================
+# TEACHER-STUDENT (paper "Teacher-student": L_student = L_PPO + lambda KL(pi_student || pi_teacher))
+# ======================================================================================================
+TEACHER_FORMAT = "yahmp-teacher-1"
+
+
+def teacher_layout(ref_vel: bool = True, history: int = 10, future: int = 12) -> dict:
+    """Teacher input layout [c_t, p_t, privileged, history, future] (issue 5's order; the authors' code has an
+    ordering slip here that we do not copy): the actor's current block (with the actor's observation noise, as
+    the authors' teacher), the critic's 132 noise-free privileged terms, the same H past blocks as the actor,
+    then K noise-free future command blocks c_{t+s}, ..., c_{t+Ks} (nearest first)."""
+    lay = obs_layout(ref_vel, history)
+    c, b = lay["command_dim"], lay["block_dim"]
+    names = [(k, v[1] - v[0]) for k, v in lay["obs_layout"].items() if k != "history"]
+    names.append(("privileged", PRIVILEGED_DIM))
+    if history > 0:
+        names.append(("history", history * b))
+    if future > 0:
+        names.append(("future", future * c))
+    layout, lo = {}, 0
+    for name, n in names:
+        layout[name] = [lo, lo + n]
+        lo += n
+    return {"command_dim": c, "block_dim": b, "teacher_obs_dim": lo, "teacher_obs_layout": layout}
+
+
+def future_commands(env: "TrackingEnv", future: int, spacing: int, clip: Optional[torch.Tensor] = None,
+                    frame: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """(n, K * command_dim): the motion commands (eq. 1) at frames f + s, f + 2s, ..., f + Ks of each (clip, f)
+    (default: every env's current clip and frame), clamped to the clip's last frame; nearest first. Noise-free
+    (privileged); a function of the motion library alone, so it can be evaluated after the rollout too."""
+    clip = env.clip if clip is None else clip
+    frame = env.frame if frame is None else frame
+    offsets = spacing * torch.arange(1, future + 1, device=clip.device)  # (K,)
+    frames = torch.minimum(frame[:, None] + offsets, env.lib.clip_len[clip][:, None] - 1)  # (n, K)
+    ref = env.reference(clip[:, None].expand(-1, future).reshape(-1), frames.reshape(-1))
+    return env.motion_command(ref).view(clip.shape[0], future * env.command_dim)
+
+
+def teacher_input(obs: torch.Tensor, critic_obs: torch.Tensor, future: Optional[torch.Tensor], block_dim: int,
+                  history: int, teacher_history: int) -> torch.Tensor:
+    """[c_t, p_t, privileged, history, future] from the env's actor input [noisy b_t, history (H blocks)], its
+    critic input [b_t, history, privileged] and future_commands(). A teacher with fewer history steps than the
+    env gets the most recent teacher_history blocks."""
+    hist = obs[:, block_dim + (history - teacher_history) * block_dim:]  # (N, teacher_history * block)
+    parts = [obs[:, :block_dim], critic_obs[:, -PRIVILEGED_DIM:], hist] + ([future] if future is not None else [])
+    return torch.cat(parts, -1)
+
+
+class FutureEncoder(nn.Module):
+    """Small 1D temporal conv net over the K future command blocks (the teacher's motion encoder):
+    Conv1d(command->32, k4, s2), ELU, Conv1d(32->16, k2, s1), ELU, flatten, Linear->64, ELU for K >= 6; the
+    kernels and stride shrink so that any K >= 1 works (K = 12: lengths 12 -> 5 -> 4)."""
+    def __init__(self, command_dim: int, future: int):
+        super().__init__()
+        self.command_dim, self.future = command_dim, future
+        k1, s1 = min(4, future), (2 if future >= 6 else 1)
+        length1 = (future - k1) // s1 + 1
+        k2 = min(2, length1)
+        self.net = nn.Sequential(nn.Conv1d(command_dim, 32, k1, s1), nn.ELU(), nn.Conv1d(32, 16, k2, 1), nn.ELU(),
+                                 nn.Flatten(), nn.Linear(16 * (length1 - k2 + 1), 64), nn.ELU())
+
+    def forward(self, fut):  # (N, K*command) -> (N, 64)
+        return self.net(fut.view(-1, self.future, self.command_dim).transpose(1, 2))
+
+
+class TeacherActor(nn.Module):
+    """Privileged teacher on teacher_layout(): own running normalizer, the Actor's history encoder, a
+    FutureEncoder, and the Actor's MLP on [c_t, p_t, privileged, history embedding (128), future embedding (64)];
+    state-independent log-std like the Actor (the KL target is a diagonal Gaussian)."""
+    def __init__(self, block_dim: int, history: int, command_dim: int, future: int,
+                 privileged_dim: int = PRIVILEGED_DIM, num_actions: int = 29, init_std: float = 1.0):
+        super().__init__()
+        self.block_dim, self.history, self.command_dim, self.future = block_dim, history, command_dim, future
+        self.dims = (block_dim + privileged_dim, block_dim * history, command_dim * future)
+        self.normalizer = Normalizer(sum(self.dims))
+        self.encoder = HistoryEncoder(block_dim, history) if history > 0 else None
+        self.future_encoder = FutureEncoder(command_dim, future) if future > 0 else None
+        self.mlp = mlp(block_dim + privileged_dim + (128 if history > 0 else 0) + (64 if future > 0 else 0),
+                       num_actions)
+        self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_std)))
+
+    def forward(self, obs):  # (N, teacher_obs_dim) -> action mean (N, 29)
+        x = self.normalizer(obs)
+        cur, h, _ = self.dims
+        parts = [x[:, :cur]]
+        if self.encoder is not None:
+            parts.append(self.encoder(x[:, cur:cur + h]))
+        if self.future_encoder is not None:
+            parts.append(self.future_encoder(x[:, cur + h:]))
+        return self.mlp(torch.cat(parts, -1))
+
+
+def diag_gaussian_kl(mu_p, std_p, mu_q, std_q) -> torch.Tensor:
+    """Closed-form KL(p || q) of two diagonal Gaussians, summed over the last (action) dim:
+    sum_i log(s_q / s_p) + (s_p^2 + (m_p - m_q)^2) / (2 s_q^2) - 1/2. The student loss uses p = student."""
+    return (torch.log(std_q / std_p) + (std_p**2 + (mu_p - mu_q) ** 2) / (2 * std_q**2) - 0.5).sum(-1)
+
+
+def kl_lambda(iteration: int, iterations: int, start: float = 0.1, end: float = 0.07) -> float:
+    """lambda at student iteration `iteration` (0-based) of `iterations`: linear from start (first) to end (last),
+    held at end afterwards (paper: 0.1 -> 0.07 over student training)."""
+    frac = min(max(iteration / max(iterations - 1, 1), 0.0), 1.0)
+    return start + (end - start) * frac
+
+
+def teacher_meta(args: Args) -> dict:
+    """The PPO checkpoint meta of the teacher's environment plus the teacher's own input layout."""
+    return {**checkpoint_meta(args), "teacher_future": args.teacher_future,
+            "teacher_future_spacing": args.teacher_future_spacing,
+            **teacher_layout(args.ref_vel, args.history, args.teacher_future)}
+
+
+def check_teacher(meta: dict, args: Args, source: str):
+    """Refuse (SystemExit `error: <file>: ...`) a teacher whose environment does not match the student's: joint
+    names, dt, command layout (ref_vel, command/block dims), action semantics (residual, actuation, action scale),
+    tracked bodies and privileged terms, and history (the teacher may not need more past blocks than the env keeps)."""
+    want = checkpoint_meta(args)
+
+    def refuse(what, t, s):
+        if isinstance(t, (list, tuple)) and isinstance(s, (list, tuple)):  # name the first difference only
+            i = next((i for i, (x, y) in enumerate(zip(t, s)) if x != y), min(len(t), len(s)))
+            t, s = (t[i] if i < len(t) else f"<{len(t)} entries>"), (s[i] if i < len(s) else f"<{len(s)} entries>")
+            what = f"{what}[{i}]"
+        raise SystemExit(f"error: {source}: teacher {what} {t!r} does not match the student's {s!r}")
+    if list(meta.get("joint_names", [])) != want["joint_names"]:
+        refuse("joint_names", list(meta.get("joint_names", [])), want["joint_names"])
+    for k in ("physics_dt", "control_dt", "decimation"):
+        if k not in meta or abs(float(meta[k]) - float(want[k])) > 1e-9:
+            refuse(k, meta.get(k), want[k])
+    for k in ("ref_vel", "command_dim", "block_dim", "residual", "actuation", "privileged_dim", "tracked_bodies"):
+        if (list(meta[k]) if isinstance(meta.get(k), (list, tuple)) else meta.get(k)) != want[k]:
+            what = f"command layout ({k})" if k in ("ref_vel", "command_dim", "block_dim") else k
+            refuse(what, meta.get(k), want[k])
+    if not np.allclose(meta.get("action_scale", []), want["action_scale"]):
+        refuse("action_scale", meta.get("action_scale"), want["action_scale"])
+    if not 0 <= int(meta.get("history", -1)) <= args.history:
+        refuse("history (must be <= the student's --history)", meta.get("history"), args.history)
+
+
+def load_teacher(source, args: Args, device) -> tuple[TeacherActor, dict]:
+    """A frozen TeacherActor (eval mode, no gradients) from a teacher checkpoint path or an in-memory payload
+    (--stage both --benchmark), after check_teacher()."""
+    name = str(source) if not isinstance(source, dict) else "<teacher stage>"
+    if isinstance(source, dict):
+        ck = source
+    else:
+        try:
+            ck = torch.load(source, map_location="cpu", weights_only=False)
+        except Exception as e:  # noqa: BLE001
+            raise SystemExit(f"error: {name}: cannot load the teacher checkpoint ({e})")
+    if not isinstance(ck, dict) or ck.get("format") != TEACHER_FORMAT:
+        fmt = ck.get("format") if isinstance(ck, dict) else type(ck).__name__
+        raise SystemExit(f"error: {name}: not a teacher checkpoint (format {fmt!r}, expected {TEACHER_FORMAT!r}; "
+                         f"--teacher takes the teacher/checkpoint.pt written by --stage teacher)")
+    meta = ck["meta"]
+    check_teacher(meta, args, name)
+    teacher = TeacherActor(meta["block_dim"], meta["history"], meta["command_dim"], meta["teacher_future"])
+    teacher.load_state_dict(ck["actor"])
+    teacher.to(device).eval()
+    teacher.requires_grad_(False)
+    return teacher, meta
+
+
+# ======================================================================================================
+# PPO UPDATE (paper's PPO table; rsl_rl's adaptive learning rate on the KL)
+# ======================================================================================================
+def ppo_loss(actor, critic, mb: dict, args: Args):
+    """Clipped PPO loss of a mini-batch: policy surrogate + vf_coef x clipped value loss - ent_coef x entropy.
+    Returns (loss, (policy loss, value loss, entropy), mu, sigma, ratio)."""
+    mu = actor(mb["obs"])
+    sigma = actor.log_std.exp().expand_as(mu)
+    dist = torch.distributions.Normal(mu, sigma)
+    logp = dist.log_prob(mb["actions"]).sum(-1)
+    entropy = dist.entropy().sum(-1).mean()
+    adv = mb["advantages"]
+    ratio = torch.exp(logp - mb["logprobs"])
+    pg = torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
+    v = critic(mb["critic_obs"])
+    v0, ret = mb["values"], mb["returns"]
+    v_clip = v0 + torch.clamp(v - v0, -args.clip_coef, args.clip_coef)
+    v_loss = torch.max((v - ret) ** 2, (v_clip - ret) ** 2).mean()
+    loss = pg + args.vf_coef * v_loss - args.ent_coef * entropy
+    return loss, (pg, v_loss, entropy), mu, sigma, ratio
+
+
+def ppo_update(actor, critic, optimizer, batch: dict, args: Args, lr: float, world_size: int = 1,
+               kl_coef: float = 0.0) -> tuple[dict, float]:
+    """update_epochs x num_minibatches of clipped PPO on a flattened batch
+    {obs, critic_obs, actions, logprobs, mu, sigma, advantages, returns, values}. Returns (stats, new lr).
+    Student stage: the batch also holds the frozen teacher's distribution at the same states (teacher_mu (n, 29),
+    teacher_sigma (n, 29)), and the loss adds kl_coef * KL(pi_student || pi_teacher) on each mini-batch."""
+    distill = "teacher_mu" in batch  # student stage
+    n = batch["obs"].shape[0]
+    mb = n // args.num_minibatches
+    stats = {k: torch.zeros((), device=batch["obs"].device) for k in
+             ["loss/policy", "loss/value", "loss/entropy", "loss/kl", "loss/clipfrac"]}
+    count = 0
+    params = list(actor.parameters()) + list(critic.parameters())
+    for _ in range(args.update_epochs):
+        perm = torch.randperm(n, device=batch["obs"].device)
+        for j in range(args.num_minibatches):
+            idx = perm[j * mb:(j + 1) * mb]
+            mbatch = {k: v[idx] for k, v in batch.items()}
+            loss, parts, mu, sigma, ratio = ppo_loss(actor, critic, mbatch, args)
+            with torch.no_grad():  # KL(old || new) of the diagonal Gaussians -> adaptive learning rate
+                mu0, s0 = mbatch["mu"], mbatch["sigma"]
+                kl = (torch.log(sigma / s0) + (s0**2 + (mu0 - mu) ** 2) / (2 * sigma**2) - 0.5).sum(-1).mean()
+                if world_size > 1:
+                    torch.distributed.all_reduce(kl)
+                    kl /= world_size
+                kl_v = float(kl)
+                if kl_v > 2.0 * args.desired_kl:
+                    lr = max(args.lr_min, lr / 1.5)
+                elif 0.0 < kl_v < 0.5 * args.desired_kl:
+                    lr = min(args.lr_max, lr * 1.5)
+                for g in optimizer.param_groups:
+                    g["lr"] = lr
+            pg, v_loss, entropy = parts
+            if distill:  # L_student = L_PPO + lambda KL(pi_student || pi_teacher) (closed form, summed over actions)
+                teacher_kl = diag_gaussian_kl(mu, sigma, batch["teacher_mu"][idx], batch["teacher_sigma"][idx]).mean()
+                loss = loss + kl_coef * teacher_kl
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if world_size > 1:  # gradients all-reduced (mean) over ranks
+                grads = [p.grad for p in params if p.grad is not None]
+                flat = torch.cat([g.flatten() for g in grads])
+                torch.distributed.all_reduce(flat)
+                flat /= world_size
+                off = 0
+                for g in grads:
+                    g.copy_(flat[off:off + g.numel()].view_as(g))
+                    off += g.numel()
+            nn.utils.clip_grad_norm_(params, args.max_grad_norm)
+            optimizer.step()
+            with torch.no_grad():  # accumulated on the device, read once
+                stats["loss/policy"] += pg
+                stats["loss/value"] += v_loss
+                stats["loss/entropy"] += entropy
+                stats["loss/kl"] += kl
+                stats["loss/clipfrac"] += ((ratio - 1).abs() > args.clip_coef).float().mean()
+                if distill:
+                    stats["loss/teacher_kl"] = stats.get("loss/teacher_kl", 0.0) + teacher_kl.detach()
+            count += 1
+    return {k: float(v) / count for k, v in stats.items()}, lr
+
+
+def compute_gae(rewards, values, dones, last_value, gamma, lam):
+    """GAE over (T, N) tensors. rewards already include gamma * V(terminal state) for time-outs; the
+    recursion stops at every episode end (terminated or truncated)."""
+    T = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(last_value)
+    for t in reversed(range(T)):
+        next_v = last_value if t == T - 1 else values[t + 1]
+        nonterminal = 1.0 - dones[t].float()
+        delta = rewards[t] + gamma * next_v * nonterminal - values[t]
+        last = delta + gamma * lam * nonterminal * last
+        adv[t] = last
+    return adv, adv + values
+
+
+# ======================================================================================================
+# CHECKPOINTS AND ONNX EXPORT (SPEC "Checkpoint")
+# ======================================================================================================
+def checkpoint_meta(args: Args) -> dict:
+    prof, lay = actuation_profile(args.actuation), obs_layout(args.ref_vel, args.history)
+    return {"joint_names": JOINT_NAMES, "tracked_bodies": TRACKED_BODIES, "anchor_body": "pelvis",
+            "physics_dt": PHYSICS_DT, "control_dt": CONTROL_DT, "decimation": DECIMATION, "actuation": args.actuation,
+            "kp": prof["kp"].tolist(), "kd": prof["kd"].tolist(), "action_scale": prof["action_scale"].tolist(),
+            "effort_limit": prof["effort_limit"].tolist(), "default_joint_pos": DEFAULT_JOINT_POS.tolist(),
+            "residual": args.residual, "ref_vel": args.ref_vel, "history": args.history,
+            "command_dim": lay["command_dim"], "block_dim": lay["block_dim"], "obs_dim": lay["obs_dim"],
+            "obs_layout": lay["obs_layout"], "privileged_dim": PRIVILEGED_DIM}
+
+
+def save_checkpoint(path: Path, payload: dict):
+    """Atomic: a temporary file in the same directory, then os.replace."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def export_onnx(ckpt_path: str) -> Path:
+    """ONNX actor (normalizer + encoder + MLP mean), input `obs` [N, obs_dim], output `actions` [N, 29], with
+    metadata_props like the authors' released policy."""
+    import onnx
+    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    meta = ck["meta"]
+    actor = Actor(meta["block_dim"], meta["history"])
+    actor.load_state_dict(ck["actor"])
+    actor.eval()
+    out = Path(ckpt_path).with_suffix(".onnx")
+    dummy = torch.zeros(1, meta["obs_dim"])
+    torch.onnx.export(actor, (dummy,), str(out), input_names=["obs"], output_names=["actions"],
+                      dynamic_axes={"obs": {0: "batch"}, "actions": {0: "batch"}}, opset_version=18, dynamo=False)
+    model = onnx.load(str(out))
+    csv_ = lambda xs: ",".join(repr(float(x)) if not isinstance(x, str) else x for x in xs)  # noqa: E731
+    layout = [{"name": k, "shape": [hi - lo], "flat_dim": hi - lo, "slice": [lo, hi], "history_length": 0,
+               "flatten_history_dim": True} for k, (lo, hi) in meta["obs_layout"].items()]
+    props = {"physics_dt": str(meta["physics_dt"]), "control_dt": str(meta["control_dt"]),
+             "joint_names": ",".join(meta["joint_names"]), "joint_stiffness": csv_(meta["kp"]),
+             "joint_damping": csv_(meta["kd"]), "default_joint_pos": csv_(meta["default_joint_pos"]),
+             "action_semantics": "residual_joint_position" if meta["residual"] else "default_offset_joint_position",
+             "action_dim": "29", "action_target_names": ",".join(meta["joint_names"]),
+             "action_scale": csv_(meta["action_scale"]), "action_offset": "0.0", "observation_group": "actor",
+             "observation_dim": str(meta["obs_dim"]), "observation_terms_layout": json.dumps(layout),
+             "motion_command_class":
+                 "JointRefAnchorRpMotionCommand" if meta["ref_vel"] else "JointPosAnchorRpMotionCommand",
+             "motion_command_dim": str(meta["command_dim"]), "anchor_body_name": "pelvis",
+             "body_names": ",".join(meta["tracked_bodies"]), "root_body_name": "pelvis",
+             "effort_limit": csv_(meta["effort_limit"]), "history_length": str(meta["history"]),
+             "actuation": meta["actuation"], "format": ck.get("format", "yahmp-1")}
+    del model.metadata_props[:]
+    for k, v in props.items():
+        p = model.metadata_props.add()
+        p.key, p.value = k, v
+    onnx.save(model, str(out))
+    return out
+
+
+# ======================================================================================================
+# MAIN: the training loop (CleanRL skeleton)
+# ======================================================================================================
+def validate(args: Args):
+    if args.history != 0 and args.history < 4:
+        raise SystemExit("error: --history must be 0 or >= 4 (the conv encoder needs 4 steps)")
+    if args.num_envs < 1 or args.num_steps < 1 or args.num_minibatches < 1:
+        raise SystemExit("error: --num-envs, --num-steps and --num-minibatches must be positive")
+    if (args.num_envs * args.num_steps) % args.num_minibatches:
+        raise SystemExit("error: num_envs x num_steps must be divisible by --num-minibatches")
+    if args.teacher_future < 0 or args.teacher_future_spacing < 1:
+        raise SystemExit("error: --teacher-future must be >= 0 and --teacher-future-spacing >= 1")
+    if args.stage == "student" and not args.teacher and not args.resume:
+        raise SystemExit("error: --stage student needs --teacher CKPT (the teacher/checkpoint.pt of --stage teacher)")
+
+
+def seed_everything(seed: int):
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def rng_state(device: torch.device) -> dict:
+    s = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if device.type == "cuda":
+        s["cuda"] = torch.cuda.get_rng_state(device)
+    return s
+
+
+def set_rng_state(s: dict, device: torch.device):
+    random.setstate(s["python"])
+    np.random.set_state(s["numpy"])
+    torch.set_rng_state(s["torch"])
+    if device.type == "cuda" and "cuda" in s:
+        torch.cuda.set_rng_state(s["cuda"], device)
+
+
+def stage_args(args: Args, stage: str) -> Args:
+    """The configuration a stage trains with: the teacher uses the PPO column of the paper's PPO table, the
+    student the teacher-student column (lr 3e-4, desired KL 0.008, initial std 0.4). The student's checkpoint
+    config records these effective values, so it reads like a yahmp_ppo.py config."""
+    if stage == "student":
+        return dataclasses.replace(args, learning_rate=args.student_learning_rate, desired_kl=args.student_desired_kl,
+                                   init_std=args.student_init_std)
+    return args
+
+
+def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size: int = 1,
+                ckpt: Optional[dict] = None, teacher_source=None):
+    """One PPO run (yahmp_ppo.py's training loop): stage "teacher" (TeacherActor on privileged inputs, the
+    asymmetric critic) or "student" (the deployable Actor, PPO + lambda KL(student || frozen teacher)) into
+    run_dir. Returns the checkpoint path it wrote (with --benchmark, where nothing is written, the teacher's
+    weights in memory)."""
+    args = stage_args(args, stage)
+    device = torch.device(args.device)
+    is_main = rank == 0 and not args.benchmark
+    # ---- the frozen teacher (student stage), checked against this environment before anything is built ----
+    teacher = None
+    if stage == "student":
+        teacher, tmeta = load_teacher(teacher_source, args, device)
+        if not isinstance(teacher_source, dict):  # the student's config names its teacher
+            args = dataclasses.replace(args, teacher=str(teacher_source))
+    if stage == "teacher":  # the teacher's input: [c_t, p_t, privileged, history, future] (teacher_layout)
+        future, spacing, teacher_H = args.teacher_future, args.teacher_future_spacing, args.history
+        fmt, meta = TEACHER_FORMAT, teacher_meta(args)
+        obs_dim = teacher_layout(args.ref_vel, args.history, future)["teacher_obs_dim"]
+    else:  # the student's input: yahmp_ppo.py's actor input; the teacher's future settings from its checkpoint
+        future, spacing, teacher_H = tmeta["teacher_future"], tmeta["teacher_future_spacing"], tmeta["history"]
+        fmt, meta = "yahmp-1", checkpoint_meta(args)
+        obs_dim = obs_layout(args.ref_vel, args.history)["obs_dim"]
+
+    def teacher_obs(obs, critic_obs, clip=None, frame=None):
+        """The teacher's input from the env's actor and critic inputs and the future commands of (clip, frame)
+        (default: the env's current state)."""
+        fut = future_commands(env, future, spacing, clip, frame) if future > 0 else None
+        return teacher_input(obs, critic_obs, fut, env.block_dim, args.history, teacher_H)
+
+    if is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2))
+    seed_everything(args.seed + rank)
+
+    # ---- environment, agent, optimizer ----
+    t0 = time.time()
+    if args.num_envs % world_size:
+        raise SystemExit(f"error: --num-envs {args.num_envs} does not split over {world_size} ranks")
+    if (args.num_envs // world_size * args.num_steps) % args.num_minibatches:
+        raise SystemExit("error: each rank's num_envs x num_steps must be divisible by --num-minibatches")
+    env = TrackingEnv(dataclasses.replace(args, num_envs=args.num_envs // world_size))
+    if is_main:
+        print(f"[{stage}] env: {env.N} worlds x {world_size} rank(s) on {args.device}, {env.lib.num_clips} clips "
+              f"({env.lib.num_frames * CONTROL_DT:.0f} s), actor input {obs_dim}, critic {env.critic_dim}, "
+              f"ready in {time.time() - t0:.1f} s", flush=True)
+    if stage == "teacher":  # privileged teacher actor; the student is yahmp_ppo.py's deployable Actor
+        net = TeacherActor(env.block_dim, args.history, env.command_dim, future, init_std=args.init_std)
+        actor = layer_init(net, head_gain=0.01).to(device)
+    else:
+        actor = layer_init(Actor(env.block_dim, args.history, init_std=args.init_std), head_gain=0.01).to(device)
+    critic = layer_init(Critic(env.block_dim, args.history), head_gain=1.0).to(device)
+    if world_size > 1:  # identical initial parameters on every rank
+        for p in list(actor.parameters()) + list(critic.parameters()) + list(actor.buffers()) + list(critic.buffers()):
+            torch.distributed.broadcast(p.data, 0)
+    optimizer = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=args.learning_rate)
+    lr, start_iter, env_steps = args.learning_rate, 0, 0
+    if ckpt is not None:
+        actor.load_state_dict(ckpt["actor"])
+        critic.load_state_dict(ckpt["critic"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        lr = ckpt.get("lr", lr)
+        start_iter, env_steps = ckpt["iteration"], ckpt["env_steps"]
+        if "sampler" in ckpt:
+            env.sampler.load_state_dict({k: v.to(device) for k, v in ckpt["sampler"].items()})
+        if "rng" in ckpt and rank == 0:
+            set_rng_state(ckpt["rng"], device)
+        env.reset()
+        print(f"[{stage}] resumed {args.resume} at iteration {start_iter}", flush=True)
+
+    writer = None
+    if is_main:
+        from torch.utils.tensorboard import SummaryWriter
+        writer = SummaryWriter(str(run_dir))
+        writer.add_text("config", "\n".join(f"{k}: {v}" for k, v in dataclasses.asdict(args).items()))
+
+    def save(iteration: int):
+        if not is_main:
+            return
+        payload = {"format": fmt, "iteration": iteration, "env_steps": env_steps,
+                   "config": dataclasses.asdict(args), "actor": actor.state_dict(), "critic": critic.state_dict(),
+                   "optimizer": optimizer.state_dict(), "meta": meta, "lr": lr,
+                   "sampler": env.sampler.state_dict(), "rng": rng_state(device)}
+        save_checkpoint(run_dir / "checkpoint.pt", payload)
+        env.sampler.write_csv(run_dir / "clip_stats.csv")
+
+    # ---- storage (all on the device) ----
+    T, N = args.num_steps, env.N  # N: this rank's envs
+    buf = {"obs": torch.zeros(T, N, obs_dim, device=device),
+           "critic_obs": torch.zeros(T, N, env.critic_dim, device=device),
+           "actions": torch.zeros(T, N, 29, device=device), "logprobs": torch.zeros(T, N, device=device),
+           "mu": torch.zeros(T, N, 29, device=device), "sigma": torch.zeros(T, N, 29, device=device),
+           "rewards": torch.zeros(T, N, device=device), "values": torch.zeros(T, N, device=device),
+           "dones": torch.zeros(T, N, dtype=torch.bool, device=device)}
+    if teacher is not None:  # clip and frame of every rollout state: the teacher's future commands
+        buf["clip"] = torch.zeros(T, N, dtype=torch.long, device=device)
+        buf["frame"] = torch.zeros(T, N, dtype=torch.long, device=device)
+    _, obs, critic_obs = env.observations()
+    # --iterations is the total of the run (a resumed run goes on up to it)
+    iterations = 2 * args.benchmark_iterations + 2 if args.benchmark else max(args.iterations - start_iter, 0)
+    ep_return = torch.zeros(N, device=device)
+    ret_sum = torch.zeros((), device=device, dtype=torch.float64)
+    ret_count = torch.zeros((), device=device, dtype=torch.float64)
+    split = {"physics": 0.0, "observation": 0.0, "obs_reward_reset": 0.0, "sampling": 0.0, "policy": 0.0,
+             "ppo_update": 0.0}
+    t_train = time.time()
+    it_times = []
+    timed = False  # benchmark phase 2: synchronizing time split
+    if iterations == 0 and is_main:
+        print(f"nothing to do: the run is at iteration {start_iter} of {args.iterations}")
+    sync = (lambda: torch.cuda.synchronize()) if device.type == "cuda" else (lambda: None)  # noqa: E731
+
+    for iteration in range(start_iter, start_iter + iterations):
+        if args.benchmark and iteration == start_iter + 2:  # warm-up done: end-to-end phase
+            sync()
+            t_bench = time.perf_counter()
+        if args.benchmark and iteration == start_iter + 2 + args.benchmark_iterations:  # time-split phase
+            sync()
+            t_e2e = time.perf_counter() - t_bench
+            env.timing, timed = {}, True
+            t_split = time.perf_counter()
+        t_iter = time.time()
+        t_collect = time.time()
+        # ======================= ROLLOUT =======================
+        with torch.no_grad():
+            for step in range(T):
+                if timed:
+                    sync()
+                    tp = time.perf_counter()
+                # (log-probs, means and values of the batch are evaluated after the rollout, see LEARNING)
+                policy_obs = teacher_obs(obs, critic_obs) if stage == "teacher" else obs
+                if teacher is not None:
+                    buf["clip"][step], buf["frame"][step] = env.clip, env.frame
+                mu = actor(policy_obs)
+                action = mu + actor.log_std.exp() * torch.randn_like(mu)
+                if timed:
+                    sync()
+                    split["policy"] += time.perf_counter() - tp
+                buf["obs"][step], buf["critic_obs"][step], buf["actions"][step] = policy_obs, critic_obs, action
+                obs, critic_obs, reward, terminated, truncated, terminal_critic = env.step(action)
+                # bootstrap time-outs with the value of the state at the time-out (paper: time-outs bootstrap)
+                if timed:
+                    sync()
+                    tp = time.perf_counter()
+                reward = reward + args.gamma * critic(terminal_critic) * truncated.float()
+                if timed:
+                    sync()
+                    split["policy"] += time.perf_counter() - tp
+                buf["rewards"][step], buf["dones"][step] = reward, terminated | truncated
+                ep_return += reward
+                done = terminated | truncated
+                ret_sum += (ep_return * done.float()).sum().double()
+                ret_count += done.float().sum().double()
+                ep_return.masked_fill_(done, 0.0)
+        sync()  # one sync per iteration: an honest collection / learning time split in the logs
+        t_collect = time.time() - t_collect
+        env_steps += T * N * world_size
+
+        # ======================= LEARNING =======================
+        if timed:
+            sync()
+            tu = time.perf_counter()
+        t_learn = time.time()
+        with torch.no_grad():
+            keys = ["obs", "critic_obs", "actions", "logprobs", "mu", "sigma", "values"]
+            flat = {k: buf[k].flatten(0, 1) for k in keys}  # (T * N, ...) views of buf
+            # running normalizers updated from this rollout; the behaviour statistics (mu, log-prob, value) are then
+            # evaluated under the new statistics, in one batched pass, so that the update's ratios and KL start
+            # from 0 (first iteration: raw -> normalized inputs would otherwise look like a huge policy change)
+            actor.normalizer.update(flat["obs"])
+            critic.normalizer.update(flat["critic_obs"])
+            if world_size > 1:  # average over ranks so all ranks keep identical normalizers
+                for nrm in (actor.normalizer, critic.normalizer):
+                    for b in (nrm.mean, nrm.var):
+                        torch.distributed.all_reduce(b)
+                        b /= world_size
+            for chunk in torch.arange(T * N, device=device).chunk(args.num_minibatches):
+                mu = actor(flat["obs"][chunk])
+                sigma = actor.log_std.exp().expand_as(mu)
+                flat["mu"][chunk], flat["sigma"][chunk] = mu, sigma
+                flat["logprobs"][chunk] = torch.distributions.Normal(mu, sigma).log_prob(flat["actions"][chunk]).sum(-1)
+                flat["values"][chunk] = critic(flat["critic_obs"][chunk])
+            last_value = critic(critic_obs)
+            adv, ret = compute_gae(buf["rewards"], buf["values"], buf["dones"], last_value, args.gamma, args.gae_lambda)
+            flat["returns"] = ret.flatten()
+            lam = 0.0
+            if teacher is not None:  # the frozen teacher's distribution at the batch states (inference mode, in
+                # mini-batch-sized chunks; its std is a constant); lambda linear 0.1 -> 0.07 over the iterations
+                flat["teacher_mu"] = torch.empty(T * N, 29, device=device)
+                clip, frame = buf["clip"].flatten(), buf["frame"].flatten()
+                for chunk in torch.arange(T * N, device=device).chunk(args.num_minibatches):
+                    with torch.inference_mode():
+                        t_obs = teacher_obs(flat["obs"][chunk], flat["critic_obs"][chunk], clip[chunk], frame[chunk])
+                        t_mu = teacher(t_obs)
+                    flat["teacher_mu"][chunk] = t_mu
+                flat["teacher_sigma"] = teacher.log_std.exp().expand_as(flat["teacher_mu"])
+                lam = kl_lambda(iteration, start_iter + iterations, args.kl_coef_start, args.kl_coef_end)
+            a = adv.flatten()
+            flat["advantages"] = (a - a.mean()) / (a.std() + 1e-8)
+        stats, lr = ppo_update(actor, critic, optimizer, flat, args, lr, world_size, kl_coef=lam)
+        t_learn = time.time() - t_learn
+        if timed:
+            sync()
+            split["ppo_update"] += time.perf_counter() - tu
+        ts = time.perf_counter()
+        env.sampler.refresh()
+        if timed:
+            sync()
+            split["sampling"] += time.perf_counter() - ts
+        it_times.append(time.time() - t_iter)
+        if args.benchmark and rank == 0:
+            print(f"benchmark iteration {iteration - start_iter + 1}/{iterations}: {it_times[-1]:.3f} s", flush=True)
+
+        # ======================= LOGGING / CHECKPOINTS =======================
+        it_done = iteration + 1
+        if is_main and (it_done % args.log_every == 0 or it_done == start_iter + iterations):
+            es = env.read_stats()
+            n_ret = float(ret_count)
+            mean_ret = float(ret_sum) / max(n_ret, 1.0)
+            ret_sum.zero_(); ret_count.zero_()
+            sps = T * N * world_size / max(it_times[-1], 1e-9)
+            scalars = {**es, **stats, "charts/learning_rate": lr, "charts/episode_return": mean_ret,
+                       "charts/SPS": sps, "charts/SPS_collection": T * N * world_size / max(t_collect, 1e-9),
+                       "charts/SPS_learning": T * N * world_size / max(t_learn, 1e-9),
+                       "charts/time_collection_s": t_collect, "charts/time_learning_s": t_learn,
+                       "charts/action_std": float(actor.log_std.detach().exp().mean()),
+                       "charts/sampling_entropy": float(env.sampler.entropy())}
+            if teacher is not None:
+                scalars["charts/kl_coef"] = lam
+            for k, v in scalars.items():
+                writer.add_scalar(k, v, it_done)
+            eta = (start_iter + iterations - it_done) * (sum(it_times[-10:]) / len(it_times[-10:]))
+            distill = f"tkl {stats['loss/teacher_kl']:.4f} lam {lam:.3f} | " if teacher is not None else ""
+            print(f"[{stage}] it {it_done:6d}/{start_iter + iterations} | steps {env_steps:.3g} | {sps:8.0f} sps | "
+                  f"ret {mean_ret:7.3f} | ep {es['episode/length_s']:5.2f} s | "
+                  f"e_body {es['tracking/e_bodies_p']:.3f} m | "
+                  f"vloss {stats['loss/value']:.4f} | kl {stats['loss/kl']:.4f} | {distill}lr {lr:.1e} | "
+                  f"std {scalars['charts/action_std']:.2f} | nan {int(es['env/nan_resets'])} "
+                  f"ovf {int(es['env/overflow_resets'])} | "
+                  f"ETA {eta / 60:6.1f} min", flush=True)
+        if is_main and (it_done % args.save_every == 0 or it_done == start_iter + iterations):
+            save(it_done)
+
+    if args.benchmark and rank == 0:
+        sync()
+        t_split = time.perf_counter() - t_split
+        n_it = args.benchmark_iterations
+        for k, v in env.timing.items():
+            split[k] = split.get(k, 0.0) + v
+        env.timing = None
+        # physics only: zero actions, same model and contact settings
+        env.ctrl.copy_(env.joint_targets(torch.zeros(N, 29, device=device)))
+        env.physics()
+        sync()
+        tp = time.perf_counter()
+        n_phys = max(20, T * 2)
+        for _ in range(n_phys):
+            env.physics()
+        sync()
+        phys_sps = n_phys * N / (time.perf_counter() - tp)
+        e2e = n_it * T * N / t_e2e
+        if device.type == "cuda":
+            free, total = torch.cuda.mem_get_info(device)
+            peak = torch.cuda.max_memory_allocated(device) / 2**30
+            mem = f"torch peak {peak:.2f}, device used {(total - free) / 2**30:.2f}"
+        else:
+            mem = "n/a (cpu)"
+        name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+        print("\n" + "=" * 76)
+        print(f"[{stage}] YAHMP teacher-student benchmark: "
+              f"{name}, {N} envs x {world_size} rank(s), {n_it} iterations x {T} steps per phase")
+        print(f"flags: ref_vel={args.ref_vel} history={args.history} residual={args.residual} "
+              f"actuation={args.actuation} hand_force={args.hand_force} domain_rand={args.domain_rand} "
+              f"teacher_future={future}x{spacing} nconmax={args.nconmax} njmax={args.njmax} clips={env.lib.num_clips}")
+        print("-" * 76)
+        print(f"{'end-to-end env steps/s (collection + learning)':52s} {e2e:14.0f}")
+        print(f"{'physics-only env steps/s (zero actions, 4 substeps)':52s} {phys_sps:14.0f}")
+        print(f"{'end-to-end / physics-only':52s} {e2e / phys_sps:14.1%}")
+        print(f"{'memory (GiB)':40s} {mem:>26s}")
+        print("-" * 76)
+        print("time split per iteration, synchronized (ms):")
+        for k in ["physics", "observation", "obs_reward_reset", "sampling", "policy", "ppo_update"]:
+            print(f"  {k:50s} {1000 * split.get(k, 0.0) / n_it:12.1f}")
+        print(f"  {'total with the split (wall)':50s} {1000 * t_split / n_it:12.1f}")
+        print(f"  {'total end to end, unsynchronized (wall)':50s} {1000 * t_e2e / n_it:12.1f}")
+        print("=" * 76, flush=True)
+    if writer is not None:
+        writer.close()
+    if args.benchmark and stage == "teacher":  # nothing was written: the student takes this teacher from memory
+        return {"format": fmt, "meta": meta, "actor": actor.state_dict()}
+    return run_dir / "checkpoint.pt"
+
+
+def main(args: Args):
+    if args.export_onnx:  # a student checkpoint (yahmp-1); a teacher is not deployable
+        print(f"wrote {export_onnx(args.export_onnx)}")
+        return
+    validate(args)
+
+    # ---- distributed (torchrun): one process per GPU, envs split, gradients all-reduced ----
+    world_size = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world_size > 1:
+        import torch.distributed as dist
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if args.device.startswith("cuda"):
+            args.device = f"cuda:{local}"
+        dist.init_process_group("nccl" if args.device.startswith("cuda") else "gloo")
+    if torch.device(args.device).type == "cpu":  # Warp's CPU device is serial; one torch thread avoids oversubscribing
+        torch.set_num_threads(1)
+
+    # ---- resume: a teacher checkpoint continues the teacher stage (then the student, with --stage both), a
+    # student checkpoint (yahmp-1) the student stage; the run continues with its own configuration ----
+    ckpt, resume_stage = None, None
+    if args.resume:
+        try:
+            ckpt = torch.load(args.resume, map_location="cpu", weights_only=False)
+        except Exception as e:  # noqa: BLE001
+            raise SystemExit(f"error: {args.resume}: cannot load checkpoint ({e})")
+        if not isinstance(ckpt, dict) or ckpt.get("format") not in ("yahmp-1", TEACHER_FORMAT):
+            raise SystemExit(f"error: {args.resume}: not a yahmp-1 (student) or {TEACHER_FORMAT} checkpoint")
+        m = ckpt["meta"]
+        if m["joint_names"] != JOINT_NAMES or m["physics_dt"] != PHYSICS_DT or m["control_dt"] != CONTROL_DT:
+            raise SystemExit(f"error: {args.resume}: joint names or time steps differ from this model's")
+        resume_stage = "teacher" if ckpt["format"] == TEACHER_FORMAT else "student"
+        cli_teacher, cli_iterations = args.teacher, args.iterations
+        keep = {"resume", "device", "run_dir", "overwrite", "save_every", "log_every", "benchmark"}
+        for k, v in ckpt["config"].items():
+            if k not in keep and hasattr(args, k):
+                setattr(args, k, v)
+        if cli_iterations != Args.iterations:  # --iterations on the command line: the new total of each stage
+            args.iterations = cli_iterations
+        if resume_stage == "student":  # its config holds the student's effective PPO values
+            args.student_learning_rate, args.student_desired_kl = args.learning_rate, args.desired_kl
+            args.teacher = cli_teacher or args.teacher
+            if not args.teacher:
+                raise SystemExit(f"error: {args.resume}: the checkpoint names no teacher; pass --teacher CKPT")
+        if args.run_dir is None:  # <run-dir>/<stage>/checkpoint.pt
+            args.run_dir = str(Path(args.resume).resolve().parent.parent)
+        args.overwrite = True
+    stages = {"teacher": ["teacher"], "student": ["student"], "both": ["teacher", "student"]}[args.stage]
+    if resume_stage is not None:
+        stages = stages[stages.index(resume_stage):] if resume_stage in stages else [resume_stage]
+    run_dir = Path(args.run_dir or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
+    if rank == 0 and not args.benchmark:
+        for st in stages:
+            d = run_dir / st
+            if d.exists() and any(d.iterdir()) and not args.overwrite:
+                raise SystemExit(f"error: {d} exists; pass --overwrite to write into it")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2))
+
+    # ---- the stages, one after the other ----
+    teacher_source = args.teacher
+    for st in stages:
+        resumed = ckpt if st == resume_stage else None
+        out = train_stage(args, st, run_dir / st, rank, world_size, resumed, teacher_source)
+        if st == "teacher":
+            teacher_source = out  # the student reads the teacher checkpoint just written
+            if world_size > 1:
+                torch.distributed.barrier()
+    if world_size > 1:
+        torch.distributed.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
