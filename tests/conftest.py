@@ -22,3 +22,7 @@ def shared_dir() -> Path:
 @pytest.fixture(scope="session")
 def repo_root() -> Path:
     return ROOT
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: long CPU runs, enabled with YAHMP_SLOW=1")

@@ -512,9 +512,9 @@ def test_torchrun_two_ranks_gloo_identical_parameters(clip_dir, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not __import__("os").environ.get("YAHMP_SLOW"), reason="slow (~6 min on 2 CPU cores): YAHMP_SLOW=1")
-@pytest.mark.xfail(reason="not reached at CPU scale (8 envs, 200 iterations) with the paper's PPO settings: the "
-                   "adaptive lr sits at its 1e-5 floor (KL ~0.02 per update), the std stays ~1.0, and with std 1.0 "
-                   "the action-rate penalty makes per-step rewards negative, so episodes get shorter", strict=False)
+@pytest.mark.xfail(reason="not reached at CPU scale: from soft mechanics-based gains the policy must learn "
+                   "gravity-compensating residuals; measured: 16 envs, init std 0.3, 140 iterations (54k samples): "
+                   "episode length flat at 0.70 s vs 0.73 s for zero actions. Needs the GPU run of issue 9.", strict=False)
 def test_learning_smoke_standing_clip(tmp_path):
     """A few hundred CPU iterations on one quiet standing clip: the policy keeps episodes longer than the
     zero-action policy does (both with the default randomization: reset perturbations and pushes)."""
