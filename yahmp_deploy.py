@@ -348,9 +348,9 @@ class Policy:
 
     def _load_ckpt(self, path: str):
         try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception:  # our own file with non-tensor extras
             ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as e:  # noqa: BLE001
+            raise SystemExit(f"error: {path}: cannot read checkpoint ({type(e).__name__}: {e})")
         if not isinstance(ckpt, dict) or ckpt.get("format") != "yahmp-1":
             raise SystemExit(f"error: {path}: not a yahmp-1 checkpoint")
         meta = dict(ckpt["meta"])

@@ -1483,11 +1483,22 @@ def save_checkpoint(path: Path, payload: dict):
     os.replace(tmp, path)
 
 
+def read_checkpoint(path: str) -> dict:
+    """torch.load with a clear error for a missing, unreadable or foreign file (never a traceback)."""
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001
+        raise SystemExit(f"error: {path}: cannot read checkpoint ({type(e).__name__}: {e})")
+    if not isinstance(ck, dict) or ck.get("format") not in ("yahmp-1", "yahmp-teacher-1"):
+        raise SystemExit(f"error: {path}: not a YAHMP checkpoint")
+    return ck
+
+
 def export_onnx(ckpt_path: str) -> Path:
     """ONNX actor (normalizer + encoder + MLP mean), input `obs` [N, obs_dim], output `actions` [N, 29], with
     metadata_props like the authors' released policy."""
     import onnx
-    ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    ck = read_checkpoint(ckpt_path)
     meta = ck["meta"]
     actor = Actor(meta["block_dim"], meta["history"])
     actor.load_state_dict(ck["actor"])
@@ -1576,7 +1587,7 @@ def main(args: Args):
     # ---- resume / run directory ----
     ckpt = None
     if args.resume:
-        ckpt = torch.load(args.resume, map_location="cpu", weights_only=False)
+        ckpt = read_checkpoint(args.resume)
         if ckpt.get("format") != "yahmp-1":
             raise SystemExit(f"error: {args.resume}: not a yahmp-1 checkpoint")
         m = ckpt["meta"]
