@@ -546,3 +546,23 @@ def test_benchmark_runs_on_cpu(clip_dir, capsys):
     for key in ["end-to-end env steps/s", "physics-only env steps/s", "physics", "observation", "obs_reward_reset",
                 "sampling", "policy", "ppo_update", "flags: ref_vel=True history=10"]:
         assert key in out
+
+
+def test_released_policy_tracks_in_the_training_env(shared_dir, repo_root):
+    """The strongest check of the environment: the authors' released policy (a policy we did not train) acting
+    on OUR observations, actions, actuation and physics never fails on the built-in motions, with the training
+    randomization on (friction, COM, noise, pushes); its episodes end at the clip end."""
+    ort = pytest.importorskip("onnxruntime")
+    sess = ort.InferenceSession(str(shared_dir / "policies" / "g1_yahmp.onnx"))
+    n = 4
+    torch.manual_seed(0)
+    env = Y.TrackingEnv(Y.Args(num_envs=n, device="cpu", motions=str(repo_root / "assets" / "motions")))
+    obs = env.observations()[1]
+    for _ in range(200):
+        act = np.concatenate([sess.run(None, {"obs": obs[i:i + 1].numpy()})[0] for i in range(n)])
+        obs = env.step(torch.from_numpy(act))[0]
+    stats = env.read_stats()
+    fails = sum(stats[k] for k in stats if k.startswith("termination/fail"))
+    assert stats["termination/timeout_clip_end"] > 0, stats  # episodes did end (not a vacuous pass) ...
+    assert fails == 0, stats  # ... and none by a failure
+    assert stats["tracking/e_bodies_p"] < 0.06
