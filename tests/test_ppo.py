@@ -514,7 +514,8 @@ def test_torchrun_two_ranks_gloo_identical_parameters(clip_dir, tmp_path):
 @pytest.mark.skipif(not __import__("os").environ.get("YAHMP_SLOW"), reason="slow (~6 min on 2 CPU cores): YAHMP_SLOW=1")
 @pytest.mark.xfail(reason="not reached at CPU scale: from soft mechanics-based gains the policy must learn "
                    "gravity-compensating residuals; measured: 16 envs, init std 0.3, 250 iterations (96k samples): "
-                   "episode length 0.77 s vs 0.73 s for zero actions (within noise). Needs the GPU run of issue 9.", strict=False)
+                   "episode length 0.77 s vs 0.73 s for zero actions (within noise). Needs the GPU run of issue 9.",
+                   strict=False)
 def test_learning_smoke_standing_clip(tmp_path):
     """A few hundred CPU iterations on one quiet standing clip: the policy keeps episodes longer than the
     zero-action policy does (both with the default randomization: reset perturbations and pushes)."""
