@@ -1603,7 +1603,7 @@ def ppo_update(actor, critic, optimizer, batch: dict, args: Args, lr: float, wor
     n = batch["obs"].shape[0]
     mb = n // args.num_minibatches
     stats = {k: torch.zeros((), device=batch["obs"].device) for k in
-             ["loss/policy", "loss/value", "loss/entropy", "loss/kl", "loss/clipfrac"]}
+             ["loss/policy", "loss/value", "loss/entropy", "loss/kl", "loss/clipfrac", "charts/lr_mean"]}
     count = 0
     params = list(actor.parameters()) + list(critic.parameters())
     for _ in range(args.update_epochs):
@@ -1648,6 +1648,7 @@ def ppo_update(actor, critic, optimizer, batch: dict, args: Args, lr: float, wor
                 stats["loss/entropy"] += entropy
                 stats["loss/kl"] += kl
                 stats["loss/clipfrac"] += ((ratio - 1).abs() > args.clip_coef).float().mean()
+                stats["charts/lr_mean"] += lr  # the rule adapts per mini-batch: log the mean it used
                 if distill:
                     stats["loss/teacher_kl"] = stats.get("loss/teacher_kl", 0.0) + teacher_kl.detach()
             count += 1
@@ -2022,7 +2023,8 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
             print(f"[{stage}] it {it_done:6d}/{start_iter + iterations} | steps {env_steps:.3g} | {sps:8.0f} sps | "
                   f"ret {mean_ret:7.3f} | ep {es['episode/length_s']:5.2f} s | "
                   f"e_body {es['tracking/e_bodies_p']:.3f} m | "
-                  f"vloss {stats['loss/value']:.4f} | kl {stats['loss/kl']:.4f} | {distill}lr {lr:.1e} | "
+                  f"vloss {stats['loss/value']:.4f} | kl {stats['loss/kl']:.4f} | "
+                  f"{distill}lr {stats['charts/lr_mean']:.1e} | "
                   f"std {scalars['charts/action_std']:.2f} | nan {int(es['env/nan_resets'])} "
                   f"ovf {int(es['env/overflow_resets'])} | "
                   f"ETA {eta / 60:6.1f} min", flush=True)
