@@ -1,0 +1,29 @@
+"""The four scripts copy shared code on purpose (CleanRL style); this proves the copies agree: the network code that
+reads a checkpoint is the same source everywhere, and the robot constants (joint order, default pose, tracked and
+evaluation bodies, motor table) are the same values."""
+import inspect
+
+import numpy as np
+import pytest
+
+import yahmp_deploy
+import yahmp_eval
+import yahmp_ppo
+import yahmp_teacher_student
+
+SCRIPTS = [yahmp_eval, yahmp_deploy, yahmp_teacher_student]
+
+
+@pytest.mark.parametrize("mod", SCRIPTS, ids=lambda m: m.__name__)
+@pytest.mark.parametrize("name", ["Normalizer", "HistoryEncoder", "mlp", "Actor"])
+def test_network_code_is_the_same_source(mod, name):
+    assert inspect.getsource(getattr(mod, name)) == inspect.getsource(getattr(yahmp_ppo, name))
+
+
+@pytest.mark.parametrize("mod", SCRIPTS, ids=lambda m: m.__name__)
+def test_robot_constants_agree(mod):
+    assert list(mod.JOINT_NAMES) == list(yahmp_ppo.JOINT_NAMES)
+    np.testing.assert_array_equal(np.asarray(mod.DEFAULT_JOINT_POS, np.float32), yahmp_ppo.DEFAULT_JOINT_POS)
+    for const in ["TRACKED_BODIES", "EVAL_BODIES", "MOTORS"]:
+        if hasattr(mod, const):
+            assert getattr(mod, const) == getattr(yahmp_ppo, const), const
