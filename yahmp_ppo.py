@@ -790,6 +790,7 @@ class TrackingEnv:
         # ---- per-env state ----
         self.clip = torch.zeros(N, dtype=torch.long, device=dev)
         self.frame = torch.zeros(N, dtype=torch.long, device=dev)  # frame inside the clip
+        self._ref_key, self._ref = None, None  # reference() cache of the current frames
         self.episode_step = torch.zeros(N, dtype=torch.long, device=dev)
         self.last_action = torch.zeros(N, 29, **f32)
         self.history_buf = torch.zeros(N, max(self.H, 1), self.block_dim, **f32)  # b_{t-H} .. b_{t-1}
@@ -902,11 +903,19 @@ class TrackingEnv:
 
     # ------------------------------------------------------------------ reference at the current frames
     def reference(self, clip=None, frame=None) -> dict:
-        """Reference state at (clip, frame) (default: every env's current frame)."""
-        clip = self.clip if clip is None else clip
-        frame = self.frame if frame is None else frame
-        g = self.lib.clip_start[clip] + frame
-        return self.lib.frames(g)  # q, qd (N, 29); bodies (N, 14, .), 0 = pelvis (exact fp32), 1.. = tracked
+        """Reference state at (clip, frame) (default: every env's current frame): q, qd (N, 29); bodies
+        (N, 14, .), 0 = pelvis (exact fp32), 1.. = tracked. The default is decoded once per change of the current
+        frames (one step reads it ~6 times): cached on the tensors' in-place version counters, which every
+        write to self.clip / self.frame (+=, copy_, masked_fill_) bumps. Read-only: callers never write into it."""
+        if clip is not None or frame is not None:
+            clip = self.clip if clip is None else clip
+            frame = self.frame if frame is None else frame
+            return self.lib.frames(self.lib.clip_start[clip] + frame)
+        key = (id(self.clip), self.clip._version, id(self.frame), self.frame._version)
+        if key != self._ref_key:
+            self._ref = self.lib.frames(self.lib.clip_start[self.clip] + self.frame)
+            self._ref_key = key
+        return self._ref
 
     def robot_state(self) -> dict:
         """Robot pelvis, tracked bodies (positions, orientations, origin velocities), joints."""

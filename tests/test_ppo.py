@@ -169,6 +169,32 @@ def test_history_is_a_sliding_window_of_past_blocks(env):
 # ------------------------------------------------------------------------------------------------------
 # command block, rewards, terminations, actions
 # ------------------------------------------------------------------------------------------------------
+def test_reference_cache_follows_every_change_of_the_frames(env):
+    """reference() of the current frames is cached per change of env.clip / env.frame: after steps, resets and
+    in-place edits it must equal a fresh decode of the library at those frames."""
+    def fresh():
+        return env.lib.frames(env.lib.clip_start[env.clip] + env.frame)
+
+    def same():
+        a, b = env.reference(), fresh()
+        return all(torch.equal(a[k], b[k]) for k in b)
+
+    torch.manual_seed(3)
+    env.reset()
+    assert same()
+    for _ in range(5):
+        env.step(0.3 * torch.randn(env.N, 29))
+        assert same()
+    env.frame.zero_()
+    assert same()
+    env.clip[0] = env.lib.num_clips - 1
+    assert same()
+    env.frame[1] += 2
+    assert same()
+    env.reset()
+    assert same()
+
+
 def test_command_block_hand_built(env):
     n = N_ENVS
     roll, pitch, yaw = 0.1, -0.2, math.pi / 2
