@@ -1067,6 +1067,9 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
 class Viewer:
     def __init__(self, sim: SimRobot):
         import mujoco.viewer
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise SystemExit("error: --viewer needs a display (DISPLAY is not set); run without it on a headless "
+                             "machine (yahmp_eval.py --video renders offscreen)")
         self.sim = sim
         self.v = mujoco.viewer.launch_passive(sim.model, sim.data)
         self.ghost = mujoco.MjData(sim.model)
@@ -1126,6 +1129,8 @@ def main(args: Args, robot=None) -> dict:
           f"{len(clips)} clip(s){' looped' if args.loop else ''}, threads {args.threads}", flush=True)
 
     sim = viewer = None
+    if args.viewer and not args.sim:
+        raise SystemExit("error: --viewer shows the in-process simulation: it needs --sim")
     if args.sim:
         first = player.first_frame()
         sim = SimRobot(args.scene, args.sim_pd, first["root_pos"], first["root_quat"], DEFAULT_JOINT_POS,

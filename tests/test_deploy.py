@@ -496,6 +496,58 @@ def test_state_sequence_and_approach(tmp_path):
 # ------------------------------------------------------------------------------------------------------
 # in-process --sim runs
 # ------------------------------------------------------------------------------------------------------
+def test_sim_viewer_draws_the_reference_ghost_and_closing_it_stops_safely(tmp_path, random_ckpt, handsup_clip,
+                                                                          monkeypatch):
+    """--sim --viewer with a stand-in for mujoco.viewer.launch_passive (no display here): every sync draws the
+    reference as translucent ghost geoms into the user scene at the reference pose, and closing the window ends
+    the run through damping, like Ctrl-C."""
+    import mujoco.viewer
+    model = mujoco.MjModel.from_xml_path(SCENE)
+
+    class FakeHandle:
+        def __init__(self):
+            self.user_scn = mujoco.MjvScene(model, maxgeom=2000)
+            self.syncs, self.ghost_geoms, self.pelvis_z = 0, [], []
+
+        def is_running(self):
+            return self.syncs < 80  # the user closes the window after 80 frames
+
+        def lock(self):
+            import contextlib
+            return contextlib.nullcontext()
+
+        def sync(self):
+            self.syncs += 1
+            g = [self.user_scn.geoms[i] for i in range(self.user_scn.ngeom)]
+            self.ghost_geoms.append(len(g))
+            assert all(abs(x.rgba[3] - 0.3) < 1e-6 for x in g)
+            if g:
+                self.pelvis_z.append(max(x.pos[2] for x in g))
+
+    handle = FakeHandle()
+    monkeypatch.setattr(mujoco.viewer, "launch_passive", lambda m, d: handle)
+    monkeypatch.setenv("DISPLAY", ":99")
+    args = D.Args(ckpt=str(random_ckpt), motion=(str(handsup_clip),), sim=True, autostart=True, realtime=False,
+                  viewer=True, pre_damping_s=0.2, approach_s=0.5, duration=10.0, max_tilt_deg=180.0,
+                  limit_margin=10.0)
+    stats = D.main(args)
+    assert stats["exit_reason"] == "viewer closed"
+    assert [e["state"] for e in stats["events"]][-1] == "damping"
+    assert handle.syncs == 80 and max(handle.ghost_geoms) > 10  # the ghost's geoms were drawn
+    assert 0.5 < np.median(handle.pelvis_z) < 2.0  # at the reference's height, not at the origin
+
+
+def test_viewer_needs_sim_and_a_display(random_ckpt, handsup_clip, monkeypatch):
+    with pytest.raises(SystemExit, match="needs --sim"):
+        D.main(D.Args(ckpt=str(random_ckpt), motion=(str(handsup_clip),), viewer=True))
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if __import__("sys").platform.startswith("linux"):
+        with pytest.raises(SystemExit, match="needs a display"):
+            D.main(D.Args(ckpt=str(random_ckpt), motion=(str(handsup_clip),), sim=True, viewer=True,
+                          realtime=False))
+
+
 @pytest.mark.parametrize("sim_pd", ["explicit", "implicit"])
 def test_sim_run_checkpoint(tmp_path, random_ckpt, handsup_clip, sim_pd):
     """In-process --sim run of a SPEC checkpoint (random weights): states, 50 policy steps, gains, smooth approach,
