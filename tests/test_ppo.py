@@ -549,8 +549,9 @@ def test_learning_smoke_standing_clip(tmp_path):
     end after 0.75 s; the policy must learn gravity-compensating residuals (it does: the knee residuals turn
     negative, i.e. toward extension). With the paper's initial std 1.0 the action-rate penalty (-0.1 x 0.02 x
     E|a_t - a_t-1|^2 = -0.12 per step) outweighs the tracking reward (at most +0.13 per step), so at 1.5k samples
-    per update the first hundred iterations learn to fall sooner (episodes 0.65 -> 0.19 s); at GPU scale the std
-    shrinks first. We use std 0.5 (0.3 learns too, slower: the KL-adaptive lr scales with the std). Measured mean
+    per update the first hundred iterations learn to fall sooner (episodes 0.65 -> 0.19 s), and recover only once
+    the std has shrunk (256 envs: 0.61 -> 0.22 s at iteration 60, back to 0.51 s at 150, std 0.75): too long
+    for a test. We use std 0.5 (0.3 learns too, slower: the KL-adaptive lr scales with the std). Measured mean
     policy episode length vs zero actions 0.754 s: std 0.5 seed 2, 40/80/120/160 iterations: 0.82/0.84/0.87/0.89 s;
     seed 1 150 iterations: 0.93 s; std 0.3 seed 1 250 iterations: 1.00 s; this test (2 ranks): 0.957 s."""
     import os
