@@ -737,6 +737,26 @@ SOLVER_LIMIT = 0b11 << 9  # ITERATIONS, LS_ITERATIONS
 PELVIS_HEIGHT_ERR, GRAVITY_Z_ERR, EE_HEIGHT_ERR = 0.25, 0.8, 0.25
 
 
+def resolve_device(spec: str) -> torch.device:
+    """The device with its index: "cuda" -> cuda:0 (torch.cuda.set_device, streams and Warp need one), "cuda:N"
+    and "cpu" kept."""
+    try:
+        dev = torch.device(spec)
+    except RuntimeError as e:
+        raise SystemExit(f"error: --device {spec!r} is not a device ({e})") from None
+    if dev.type not in ("cuda", "cpu"):
+        raise SystemExit(f"error: --device {spec!r}: only cuda, cuda:N and cpu are supported")
+    return torch.device("cuda", 0) if dev.type == "cuda" and dev.index is None else dev
+
+
+def share_cuda_stream(wp, dev: torch.device):
+    """One CUDA stream for torch and Warp, so torch ops and Warp kernels (and the captured physics graph) are
+    ordered without host syncs: torch's current stream becomes Warp's stream of `dev` (indexed)."""
+    torch.cuda.set_device(dev)
+    stream = wp.get_stream(str(dev))
+    torch.cuda.set_stream(torch.cuda.ExternalStream(stream.cuda_stream, device=dev))
+
+
 # ======================================================================================================
 # ENVIRONMENT: batched G1 tracking on MuJoCo Warp, torch views of the Warp arrays
 # ======================================================================================================
@@ -753,13 +773,12 @@ class TrackingEnv:
         self.wp, self.mjw = wp, mjw
         self.args = args
         self.N = N = args.num_envs
-        self.device = dev = torch.device(args.device)
+        self.device = dev = resolve_device(args.device)
         self.cuda = dev.type == "cuda"
-        self.wp_device = f"cuda:{dev.index or 0}" if self.cuda else "cpu"
+        self.wp_device = str(dev)  # "cuda:N" or "cpu": the same name for torch and Warp
         wp.set_device(self.wp_device)
-        if self.cuda:  # one stream shared by torch and Warp
-            torch.cuda.set_device(dev)
-            torch.cuda.set_stream(torch.cuda.ExternalStream(wp.get_stream(self.wp_device).cuda_stream))
+        if self.cuda:
+            share_cuda_stream(wp, dev)
 
         # ---- model with the selected actuation profile (eqs. 7-8) ----
         self.mjm = mjm = load_model(args.actuation)
@@ -1803,7 +1822,7 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
     run_dir. Returns the checkpoint path it wrote (with --benchmark, where nothing is written, the teacher's
     weights in memory)."""
     args = stage_args(args, stage)
-    device = torch.device(args.device)
+    device = resolve_device(args.device)
     is_main = rank == 0 and not args.benchmark
     # ---- the frozen teacher (student stage), checked against this environment before anything is built ----
     teacher = None
@@ -2105,6 +2124,7 @@ def main(args: Args):
         if args.device.startswith("cuda"):
             args.device = f"cuda:{local}"
         dist.init_process_group("nccl" if args.device.startswith("cuda") else "gloo")
+    args.device = str(resolve_device(args.device))  # every later use (env, Warp, checkpoints) sees the indexed name
     if torch.device(args.device).type == "cpu":  # Warp's CPU device is serial; one torch thread avoids oversubscribing
         torch.set_num_threads(1)
 
