@@ -1611,6 +1611,9 @@ def main(args: Args):
         dist.init_process_group("nccl" if args.device.startswith("cuda") else "gloo")
     device = resolve_device(args.device)
     args.device = str(device)  # every later use (env, Warp, checkpoints) sees the indexed name
+    # TF32 matmuls on GPU: the PPO update is float32 GEMMs over ~200k samples x 5 epochs; TF32 (10-bit mantissa
+    # products, float32 accumulation): its speed-up on an H100 is in README Performance. Physics is unaffected.
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
     if device.type == "cpu":  # Warp's CPU device is serial; one torch thread avoids oversubscribing small machines
         torch.set_num_threads(1)
 

@@ -2125,6 +2125,9 @@ def main(args: Args):
             args.device = f"cuda:{local}"
         dist.init_process_group("nccl" if args.device.startswith("cuda") else "gloo")
     args.device = str(resolve_device(args.device))  # every later use (env, Warp, checkpoints) sees the indexed name
+    # TF32 matmuls on GPU: the PPO update is float32 GEMMs over ~200k samples x 5 epochs; TF32 (10-bit mantissa
+    # products, float32 accumulation): its speed-up on an H100 is in README Performance. Physics is unaffected.
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
     if torch.device(args.device).type == "cpu":  # Warp's CPU device is serial; one torch thread avoids oversubscribing
         torch.set_num_threads(1)
 
