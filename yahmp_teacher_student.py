@@ -2125,9 +2125,11 @@ def main(args: Args):
             args.device = f"cuda:{local}"
         dist.init_process_group("nccl" if args.device.startswith("cuda") else "gloo")
     args.device = str(resolve_device(args.device))  # every later use (env, Warp, checkpoints) sees the indexed name
-    # TF32 matmuls on GPU: the PPO update is float32 GEMMs over ~200k samples x 5 epochs; TF32 (10-bit mantissa
-    # products, float32 accumulation): its speed-up on an H100 is in README Performance. Physics is unaffected.
+    # GPU learning speed (README Performance): TF32 matmuls and convolutions (10-bit mantissa products, float32
+    # accumulation) for the PPO update's GEMMs; cuDNN autotuning, since the history encoder's Conv1d sees the same
+    # few batch shapes all run long (rollout, mini-batch). Physics is unaffected.
     torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
+    torch.backends.cudnn.benchmark = True
     if torch.device(args.device).type == "cpu":  # Warp's CPU device is serial; one torch thread avoids oversubscribing
         torch.set_num_threads(1)
 
