@@ -11,6 +11,7 @@ Usage:
   python yahmp_eval.py --ckpt A.pt --ckpt B.pt --motions TEST --names nominal,no-res --out runs/eval
   python yahmp_eval.py --onnx ../shared/policies/g1_yahmp.onnx --motions TEST --wrist-ref zero
   python yahmp_eval.py --onnx P.onnx P.onnx --names zero,recorded --wrist-ref zero,recorded --motions TEST
+  python yahmp_eval.py --onnx g1_yahmp.onnx --twist2 twist2_1017_25k.onnx --wrist-ref zero,recorded --sim mujoco --motions TEST
 Outputs (in --out): table.md / table.tex (booktabs) / table.csv (first policy = reference, relative change in
 parentheses, bold = best mean), table_categories.md (with --categories), summary.json (all numbers, conventions,
 Wilcoxon signed-rank tests vs the reference, Holm-corrected), per_clip.csv, box_plots.png/.pdf,
@@ -49,6 +50,8 @@ class Args:
     """checkpoints (yahmp-1 format) to evaluate; the first policy given (checkpoints first, then ONNX) is the reference"""
     onnx: list[str] = field(default_factory=list)
     """ONNX policies with YAHMP metadata (e.g. ../shared/policies/g1_yahmp.onnx), evaluated with the same protocol"""
+    twist2: list[str] = field(default_factory=list)
+    """TWIST2 low-level ONNX policies (e.g. ../shared/policies/twist2_1017_25k.onnx, input [N, 1432]), run with TWIST2's own observation, default pose, PD gains, action scale and clipping under the same protocol (listed after --ckpt and --onnx policies); --sim mujoco only"""
     motions: str = "assets/motions"
     """test clips: a .npz, a directory (recursive), a .txt list or a glob (SPEC clip format, 50 Hz)"""
     names: str = ""
@@ -479,8 +482,116 @@ class OnnxPolicy:
         return self.sess.run(None, {self.inp: obs})[0].astype(np.float64)
 
 
+# ----------------------------------------------------------------------------------------------------------
+# TWIST2, the paper's external baseline (Sec. "Comparison with TWIST2", TWIST2 row of the tracking-performance
+# table), under the same protocol: its released low-level policy (ONNX input `input` [N, 1432], output `output`
+# [N, 29], no metadata) with its own observation, default pose, PD gains, action scale and action clipping.
+# Facts from TWIST2's public code (amazon-far/TWIST2; read from copies of its files in public forks):
+#   [sim] deploy_real/server_low_level_g1_sim.py        its MuJoCo sim2sim low-level controller
+#   [srv] deploy_real/server_motion_lib.py              build_mimic_obs: the mimic command it streams
+#   [env] legged_gym/legged_gym/envs/g1/g1_mimic_future.py       compute_observations, _get_mimic_obs
+#   [cfg] legged_gym/legged_gym/envs/g1/g1_mimic_future_config.py, g1_mimic_distill_config.py
+#   [rot] deploy_real/data_utils/rot_utils.py           quatToEuler (roll, pitch, yaw; w-first quaternion)
+# and from the YAHMP authors' runs of this file (fabio-amadio/yahmp):
+#   [yahmp] src/yahmp/scripts/deploy/run_twist2_onnx_mujoco.py,
+#           src/yahmp/scripts/evaluation/evaluate_twist2_onnx_success_parallel.py
+# The ONNX graph itself slices its input at 35, 127, 1397 (mimic, proprioception, history, future).
+# ----------------------------------------------------------------------------------------------------------
+TWIST2_MIMIC, TWIST2_PROPRIO, TWIST2_HISTORY = 35, 92, 10  # [cfg] n_mimic_obs_single 6 + 29, n_proprio 3 + 2 + 3*29, history_len
+TWIST2_OBS_DIM = (TWIST2_MIMIC + TWIST2_PROPRIO) * (1 + TWIST2_HISTORY) + TWIST2_MIMIC  # 127 * 11 + 35 = 1432
+# joint order = JOINT_NAMES ([yahmp] TWIST2_G1_JOINT_NAMES); [sim] default_dof_pos = [cfg] default_joint_angles
+TWIST2_DEFAULT_JOINT_POS = np.array([-0.2, 0.0, 0.0, 0.4, -0.2, 0.0] * 2 + [0.0] * 3
+                                    + [0.0, 0.4, 0.0, 1.2, 0.0, 0.0, 0.0] + [0.0, -0.4, 0.0, 1.2, 0.0, 0.0, 0.0])
+TWIST2_KP = np.array([100, 100, 100, 150, 40, 40] * 2 + [150] * 3 + [40, 40, 40, 40, 4, 4, 4] * 2, float)  # [sim] stiffness
+TWIST2_KD = np.array([2, 2, 2, 4, 2, 2] * 2 + [4] * 3 + [5, 5, 5, 5, 0.2, 0.2, 0.2] * 2)  # [sim] damping
+TWIST2_TORQUE_LIMIT = TWIST2_KP.copy()  # [sim] torque_limits: the same numbers as its stiffness
+TWIST2_ACTION_SCALE, TWIST2_ACTION_CLIP = 0.5, 10.0  # [sim] action_scale 0.5 on every joint; np.clip(raw_action, -10, 10)
+TWIST2_ANG_VEL_SCALE, TWIST2_JOINT_VEL_SCALE = 0.25, 0.05  # [sim] ang_vel * 0.25, dof_vel * 0.05
+TWIST2_ANKLES = [4, 5, 10, 11]  # [sim] ankle_idx, [env]: the ankle joint velocities are observed as 0
+
+
+def twist2_roll_pitch(q):
+    """Roll and pitch of w-first quaternions (..., 4), as [rot] quatToEuler."""
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)), np.arcsin(np.clip(2 * (w * y - z * x), -1, 1))
+
+
+def twist2_mimic_command(clip: dict) -> np.ndarray:
+    """TWIST2's mimic command for every frame (T, 35): [v_xy in the reference pelvis frame, pelvis height, roll,
+    pitch, yaw rate in the reference pelvis frame, q_ref (29)] ([env] _get_mimic_obs student mimic_obs_buf;
+    [srv] build_mimic_obs)."""
+    q = clip["body_quat_w"][:, 0]
+    v = quat_rotate_inv(q, clip["body_lin_vel_w"][:, 0])
+    w = quat_rotate_inv(q, clip["body_ang_vel_w"][:, 0])
+    roll, pitch = twist2_roll_pitch(q)
+    return np.concatenate([v[:, :2], clip["body_pos_w"][:, 0, 2:3], roll[:, None], pitch[:, None], w[:, 2:3],
+                           clip["joint_pos"]], 1).astype(np.float32)
+
+
+def twist2_proprioception(qpos, qvel, last_action) -> np.ndarray:
+    """TWIST2's proprioception (92,) of one robot: [0.25 w_base (pelvis frame, qvel[3:6]), roll, pitch,
+    q - q_default (TWIST2's), 0.05 qd with the 4 ankle joints at 0, its previous raw (unclipped) action] ([sim])."""
+    roll, pitch = twist2_roll_pitch(qpos[3:7])
+    qd = qvel[6:] * TWIST2_JOINT_VEL_SCALE
+    qd[TWIST2_ANKLES] = 0.0
+    return np.concatenate([qvel[3:6] * TWIST2_ANG_VEL_SCALE, [roll, pitch], qpos[7:] - TWIST2_DEFAULT_JOINT_POS, qd,
+                           last_action]).astype(np.float32)
+
+
+class Twist2Controller:
+    """One TWIST2 rollout on one clip. At control step k (robot state k, reference frame k): observation
+    [mimic_k, proprio_k | the 10 previous [mimic, proprio] blocks, oldest first, zeros before the start ([sim]
+    proprio_history_buf; [yahmp] history init `zeros`) | future = mimic_k ([cfg] tar_motion_steps_future = [0];
+    [sim] future_obs = action_mimic)] -> raw action a -> joint targets q_default + 0.5 clip(a, -10, 10) ([sim])."""
+
+    def __init__(self, clip: dict, net):
+        self.mimic = twist2_mimic_command(clip)  # (T, 35)
+        self.history = np.zeros((TWIST2_HISTORY, TWIST2_MIMIC + TWIST2_PROPRIO), np.float32)
+        self.last_action = np.zeros(29, np.float32)
+        self.net = net  # (1, 1432) float32 -> (1, 29)
+
+    def __call__(self, k: int, qpos, qvel):
+        """Joint targets (29,) and the raw action (29,) for robot state (qpos, qvel) at control step k."""
+        current = np.concatenate([self.mimic[k], twist2_proprioception(qpos, qvel, self.last_action)])
+        obs = np.concatenate([current, self.history.reshape(-1), self.mimic[k]])[None]  # (1, 1432)
+        self.history = np.concatenate([self.history[1:], current[None]])  # [sim]: appended after it is read
+        a = np.asarray(self.net(obs), np.float64)[0]
+        self.last_action = a.astype(np.float32)
+        return TWIST2_DEFAULT_JOINT_POS + TWIST2_ACTION_SCALE * np.clip(a, -TWIST2_ACTION_CLIP, TWIST2_ACTION_CLIP), a
+
+
+def twist2_meta() -> dict:
+    """What the rollout needs of a TWIST2 policy: its PD gains and torque limits (applied to the actuators)."""
+    return {"kind": "twist2", "kp": TWIST2_KP.tolist(), "kd": TWIST2_KD.tolist(), "effort_limit": TWIST2_TORQUE_LIMIT.tolist(),
+            "default_joint_pos": TWIST2_DEFAULT_JOINT_POS.tolist(), "action_scale": [TWIST2_ACTION_SCALE] * 29,
+            "obs_dim": TWIST2_OBS_DIM}
+
+
+class Twist2Policy:
+    """TWIST2's released ONNX low-level policy (--twist2); `controller(clip)` gives the per-rollout adapter."""
+
+    def __init__(self, path: str):
+        import onnxruntime as ort
+        so = ort.SessionOptions(); so.intra_op_num_threads = 1; so.inter_op_num_threads = 1
+        try:
+            self.sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # noqa: BLE001
+            raise EvalError(f"{path}: cannot load ONNX ({e})")
+        i, o = self.sess.get_inputs()[0], self.sess.get_outputs()[0]
+        if len(i.shape) != 2 or i.shape[1] != TWIST2_OBS_DIM or len(o.shape) != 2 or o.shape[1] != 29:
+            raise EvalError(f"{path}: not a TWIST2 policy (input {i.shape}, output {o.shape}; want [N, {TWIST2_OBS_DIM}], [N, 29])")
+        self.inp = i.name
+        self.meta = twist2_meta()
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return self.sess.run(None, {self.inp: np.ascontiguousarray(obs, np.float32)})[0]
+
+    def controller(self, clip: dict) -> Twist2Controller:
+        return Twist2Controller(clip, self)
+
+
 def load_policy(kind: str, path: str):
-    return TorchPolicy(path) if kind == "ckpt" else OnnxPolicy(path)
+    return TorchPolicy(path) if kind == "ckpt" else Twist2Policy(path) if kind == "twist2" else OnnxPolicy(path)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -537,13 +648,15 @@ def replay_reference(m: mujoco.MjModel, clip: dict) -> dict:
 
 def rollout_mujoco(m: mujoco.MjModel, clip: dict, policy, meta: dict, keep_actions: bool = False) -> dict:
     """Closed-loop rollout in C MuJoCo. Per control step: mj_step1 (state k: kinematics, contacts), observe,
-    compare, act (q_target = q_ref[k] or q_nom, + alpha a; eqs. 4-6), mj_step2, then 3 more mj_step."""
+    compare, act (q_target = q_ref[k] or q_nom, + alpha a; eqs. 4-6), mj_step2, then 3 more mj_step.
+    A policy with a `controller(clip)` (TWIST2) builds its own observation and joint targets from state k."""
     m = _copy_with_gains(m, meta)
     d, con = mujoco.MjData(m), Contacts(m)
     n = len(clip["joint_pos"]); rec = _new_record(n)
-    cmd = motion_command(clip, meta["ref_vel"])
+    ctrl = policy.controller(clip) if hasattr(policy, "controller") else None
+    cmd = motion_command(clip, meta["ref_vel"]) if ctrl is None else None
     q_nom, alpha = np.asarray(meta["default_joint_pos"]), np.asarray(meta["action_scale"])
-    hist = History(1, meta["block_dim"], meta["history"])
+    hist = History(1, meta["block_dim"], meta["history"]) if ctrl is None else None
     last_action = np.zeros((1, 29))
     d.qpos[:], d.qvel[:] = reference_state(clip, 0)
     nwarn = lambda: int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)  # noqa: E731
@@ -559,12 +672,16 @@ def rollout_mujoco(m: mujoco.MjModel, clip: dict, policy, meta: dict, keep_actio
             break
         if k == n - 1:
             break
-        block = np.concatenate([cmd[k:k + 1], proprioception(d.qpos[None], d.qvel[None], last_action, q_nom)], 1)
-        if k == 0:
-            hist.reset(block)
-        a = policy(hist.actor_input(block))  # (1, 29)
-        base = clip["joint_pos"][k] if meta["residual"] else q_nom
-        d.ctrl[:] = base + alpha * a[0]
+        if ctrl is not None:
+            d.ctrl[:], a = ctrl(k, d.qpos, d.qvel)
+            a = a[None]
+        else:
+            block = np.concatenate([cmd[k:k + 1], proprioception(d.qpos[None], d.qvel[None], last_action, q_nom)], 1)
+            if k == 0:
+                hist.reset(block)
+            a = policy(hist.actor_input(block))  # (1, 29)
+            base = clip["joint_pos"][k] if meta["residual"] else q_nom
+            d.ctrl[:] = base + alpha * a[0]
         last_action = a
         if keep_actions:
             actions.append(a[0].copy())
@@ -1169,7 +1286,7 @@ def write_video(m: mujoco.MjModel, out: Path, r: dict, name: str, fps: int = 25,
 # ----------------------------------------------------------------------------------------------------------
 # main
 # ----------------------------------------------------------------------------------------------------------
-def _merge_repeated_flags(argv: list[str], flags=("--ckpt", "--onnx", "--video")) -> list[str]:
+def _merge_repeated_flags(argv: list[str], flags=("--ckpt", "--onnx", "--twist2", "--video")) -> list[str]:
     """Accept `--ckpt A --ckpt B` as well as tyro's `--ckpt A B`."""
     vals = {f: [] for f in flags}; rest = []; cur = None
     for a in argv:
@@ -1186,10 +1303,10 @@ def _merge_repeated_flags(argv: list[str], flags=("--ckpt", "--onnx", "--video")
 
 def main(args: Args) -> dict:
     t_start = time.time()
-    policies = [("ckpt", p) for p in args.ckpt] + [("onnx", p) for p in args.onnx]
+    policies = [("ckpt", p) for p in args.ckpt] + [("onnx", p) for p in args.onnx] + [("twist2", p) for p in args.twist2]
     wrist_modes(args.wrist_ref, len(policies))
     if not policies:
-        raise EvalError("give at least one --ckpt or --onnx")
+        raise EvalError("give at least one --ckpt, --onnx or --twist2")
     for _, p in policies:
         if not Path(p).is_file():
             raise EvalError(f"{p}: no such file")
@@ -1197,6 +1314,8 @@ def main(args: Args) -> dict:
     if len(names) != len(policies) or len(set(names)) != len(names):
         raise EvalError(f"--names needs {len(policies)} distinct names, got {names}")
     sim = args.sim or ("warp" if torch.cuda.is_available() else "mujoco")
+    if args.twist2 and sim != "mujoco":
+        raise EvalError(f"--twist2 runs with --sim mujoco only (got --sim {sim}{'' if args.sim else ', the default on a GPU'})")
     m = load_model(args.model)
     for k, p in policies:  # fail early on a bad checkpoint / ONNX file
         load_policy(k, p)
@@ -1209,6 +1328,7 @@ def main(args: Args) -> dict:
     out = Path(args.out); out.mkdir(parents=True, exist_ok=True)
     keep = set(args.video) | {args.trace_clip or units[0][0]}
     print(f"[eval] {len(policies)} policies x {len(units)} clips, sim={sim}, wrist_ref={args.wrist_ref}")
+    print("[eval] policies (checkpoints, then ONNX, then TWIST2): " + ", ".join(f"{n} = {k} {p}" for n, (k, p) in zip(names, policies)))
     t0 = time.time()
     if sim == "mujoco":
         per_policy = run_mujoco(policies, units, args, keep)
