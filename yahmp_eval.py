@@ -486,7 +486,8 @@ class OnnxPolicy:
 # TWIST2, the paper's external baseline (Sec. "Comparison with TWIST2", TWIST2 row of the tracking-performance
 # table), under the same protocol: its released low-level policy (ONNX input `input` [N, 1432], output `output`
 # [N, 29], no metadata) with its own observation, default pose, PD gains, action scale and action clipping.
-# Facts from TWIST2's public code (amazon-far/TWIST2; read from copies of its files in public forks):
+# Facts from TWIST2's public code (amazon-far/TWIST2, read in its public forks xiangyang-95/TWIST2 for deploy_real/
+# and andyrunrunrun/TWIST2 for legged_gym/ and rot_utils; other forks carry the same values):
 #   [sim] deploy_real/server_low_level_g1_sim.py        its MuJoCo sim2sim low-level controller
 #   [srv] deploy_real/server_motion_lib.py              build_mimic_obs: the mimic command it streams
 #   [env] legged_gym/legged_gym/envs/g1/g1_mimic_future.py       compute_observations, _get_mimic_obs
@@ -562,9 +563,8 @@ class Twist2Controller:
 
 def twist2_meta() -> dict:
     """What the rollout needs of a TWIST2 policy: its PD gains and torque limits (applied to the actuators)."""
-    return {"kind": "twist2", "kp": TWIST2_KP.tolist(), "kd": TWIST2_KD.tolist(), "effort_limit": TWIST2_TORQUE_LIMIT.tolist(),
-            "default_joint_pos": TWIST2_DEFAULT_JOINT_POS.tolist(), "action_scale": [TWIST2_ACTION_SCALE] * 29,
-            "obs_dim": TWIST2_OBS_DIM}
+    return {"kp": TWIST2_KP.tolist(), "kd": TWIST2_KD.tolist(), "effort_limit": TWIST2_TORQUE_LIMIT.tolist(),
+            "default_joint_pos": TWIST2_DEFAULT_JOINT_POS.tolist(), "action_scale": [TWIST2_ACTION_SCALE] * 29}
 
 
 class Twist2Policy:
