@@ -4,6 +4,8 @@ Paper, "Teacher-student": first a teacher actor is trained with PPO on privilege
 then it is frozen and a student that sees only deployable observations is trained with PPO plus a penalty toward
 the teacher's action distribution,  L_student = L_PPO + lambda KL(pi_student || pi_teacher),  lambda linearly
 annealed from 0.1 to 0.07 over student training. Both stages run 20,000 iterations with 8,192 envs by default.
+--distill action is the authors' other student: L_PPO + beta |mu_student - mu_teacher|^2 (or Huber), beta linear
+1.0 -> 0.0 over 10,000 iterations.
 
     python yahmp_teacher_student.py                                  # both stages (GPU): teacher, then student
     python yahmp_teacher_student.py --stage teacher                  # -> runs/X/teacher/checkpoint.pt
@@ -57,6 +59,15 @@ class Args:
     """actuation profile: mechanics-based gains (eqs. 7-8, nominal) or the stiffer fixed-scale profile"""
     hand_force: bool = False
     """hand-force randomization (FALCON-style torque-feasible forces at a hand, capped at 20 N)"""
+    future: int = 0
+    """YAHMP-Future (the authors' newest variant): actor and critic also see the motion commands (eq. 1) of K
+    future frames at 4-step spacing (t+4, ..., t+4K, clamped to the clip's last frame; the authors use K = 12,
+    about 1 s ahead) through a small conv encoder; 0 = nominal (no future block). Deployable: the clip is known"""
+    hand_force_stages: Optional[str] = None
+    """with --hand-force: curriculum of the feasible-force fraction range, 'S:LO,HI ...' (e.g. '0:0.0,0.3
+    4000:0.0,0.6 8000:0.0,1.0'): from PPO iteration S on (S counts PPO iterations, not env steps; the first stage
+    is at 0) new events draw the fraction from U(LO, HI); default off: U(0.05, 0.25) throughout"""
+
 
     # ---- teacher-student (paper "Teacher-student"): the stages and what the teacher sees ----
     stage: Literal["teacher", "student", "both"] = "both"
@@ -149,10 +160,26 @@ class Args:
     """student: target KL for the adaptive learning rate"""
     student_init_std: float = 0.4
     """student: initial policy standard deviation"""
+    distill: Literal["kl", "action"] = "kl"
+    """student: the term toward the teacher added to PPO: kl = lambda KL(pi_student || pi_teacher) (the paper's);
+    action = beta x action matching between the student's and the teacher's mean actions (behaviour cloning,
+    the authors' second student)"""
     kl_coef_start: float = 0.1
-    """student: coefficient lambda of KL(student || teacher) at the first iteration"""
+    """student, --distill kl: coefficient lambda of KL(student || teacher) at the first iteration"""
     kl_coef_end: float = 0.07
-    """student: lambda at the last iteration (linear in between)"""
+    """student, --distill kl: lambda at the end of the anneal (linear in between; the authors' code: 0.0)"""
+    kl_coef_iterations: Optional[int] = None
+    """student, --distill kl: length of the linear lambda anneal in student PPO iterations, then held (default: the
+    whole student run, as the paper; the authors' code: 10000)"""
+    distill_loss: Literal["mse", "huber"] = "mse"
+    """student, --distill action: action matching loss, mean over batch and joints of (mu_s - mu_t)^2 or the Huber
+    loss (delta 1)"""
+    action_coef_start: float = 1.0
+    """student, --distill action: coefficient beta of the action matching loss at the first iteration"""
+    action_coef_end: float = 0.0
+    """student, --distill action: beta at the end of the anneal (linear in between), then held"""
+    action_coef_iterations: int = 10000
+    """student, --distill action: length of the linear beta anneal in student PPO iterations"""
 
 
 # ======================================================================================================
@@ -247,20 +274,40 @@ def load_model(profile: str) -> mujoco.MjModel:
 # ======================================================================================================
 # OBSERVATION LAYOUT (paper eqs. 1-3; SPEC "Observations": the released policy's layout)
 # ======================================================================================================
-def obs_layout(ref_vel: bool = True, history: int = 10) -> dict:
-    """Actor input layout [c_t, p_t, history]; returns dims and {name: [lo, hi]} (the checkpoint's obs_layout)."""
+FUTURE_SPACING = 4  # --future: control steps between the future commands (t+4, t+8, ...)
+
+
+def obs_layout(ref_vel: bool = True, history: int = 10, future: int = 0) -> dict:
+    """Actor input layout [c_t, p_t, history, future]; returns dims and {name: [lo, hi]} (the checkpoint's
+    obs_layout). The critic input is [actor input, privileged]; future (--future K) holds c_{t+4} .. c_{t+4K}."""
     command_dim = 64 if ref_vel else 35
     block_dim = command_dim + 93
     names = [("command", command_dim), ("base_ang_vel", 3), ("projected_gravity", 3), ("joint_pos", 29),
              ("joint_vel", 29), ("actions", 29)]
     if history > 0:
         names.append(("history", history * block_dim))
+    if future > 0:
+        names.append(("future", future * command_dim))
     layout, lo = {}, 0
     for name, n in names:
         layout[name] = [lo, lo + n]
         lo += n
     return {"command_dim": command_dim, "block_dim": block_dim, "obs_dim": lo, "obs_layout": layout,
             "privileged_dim": PRIVILEGED_DIM, "critic_dim": lo + PRIVILEGED_DIM}
+
+
+def future_commands(env: "TrackingEnv", future: int, spacing: int, clip: Optional[torch.Tensor] = None,
+                    frame: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """(n, K * command_dim): the motion commands (eq. 1) at frames f + s, f + 2s, ..., f + Ks of each (clip, f)
+    (default: every env's current clip and frame), clamped to the clip's last frame; nearest first. Noise-free;
+    a function of the motion library alone, so it can be evaluated after the rollout too. The one definition of
+    the future block: --future K (s = FUTURE_SPACING) and the teacher's --teacher-future of the teacher-student."""
+    clip = env.clip if clip is None else clip
+    frame = env.frame if frame is None else frame
+    offsets = spacing * torch.arange(1, future + 1, device=clip.device)  # (K,)
+    frames = torch.minimum(frame[:, None] + offsets, env.lib.clip_len[clip][:, None] - 1)  # (n, K)
+    ref = env.reference(clip[:, None].expand(-1, future).reshape(-1), frames.reshape(-1))
+    return env.motion_command(ref).view(clip.shape[0], future * env.command_dim)
 
 
 # ======================================================================================================
@@ -828,10 +875,10 @@ class TrackingEnv:
         mid, half = rng.mean(-1), 0.5 * (rng[:, 1] - rng[:, 0])
         self.q_lo, self.q_hi = rng[:, 0], rng[:, 1]
         self.soft_lo, self.soft_hi = mid - 0.9 * half, mid + 0.9 * half
-        lay = obs_layout(args.ref_vel, args.history)
+        lay = obs_layout(args.ref_vel, args.history, args.future)
         self.command_dim, self.block_dim, self.obs_dim = lay["command_dim"], lay["block_dim"], lay["obs_dim"]
         self.critic_dim, self.layout = lay["critic_dim"], lay["obs_layout"]
-        self.H = args.history
+        self.H, self.K = args.history, args.future
         self.max_episode_steps = int(round(args.max_episode_s / CONTROL_DT))
         self.gravity_w = torch.tensor([0.0, 0.0, -1.0], **f32)
         # noise ranges of the current block (DR table), in block order
@@ -859,6 +906,7 @@ class TrackingEnv:
         self.hf_dir = torch.zeros(N, 3, **f32)
         self.hf_offset = torch.zeros(N, 3, **f32)
         self.hf_frac = torch.zeros(N, **f32)
+        self.hf_frac_lo, self.hf_frac_span = 0.05, 0.2  # fraction U(0.05, 0.25); --hand-force-stages changes it
         self.hf_force = torch.zeros(N, 3, **f32)  # the force applied this step (world)
         self.hand_ids = torch.tensor([body_names.index(f"{s}_wrist_yaw_link") for s in ("left", "right")], device=dev)
         palm = [mjm.site_pos[mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SITE, s)] for s in ("left_palm", "right_palm")]
@@ -1050,11 +1098,13 @@ class TrackingEnv:
         return torch.cat([self.motion_command(), self.proprioception()], -1)
 
     def assemble(self, block: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Actor input [noisy b_t, history] (N, obs_dim) and critic input [b_t, history, privileged]
-        (N, critic_dim); history_buf holds b_{t-H} .. b_{t-1}, oldest first."""
+        """Actor input [noisy b_t, history, future] (N, obs_dim) and critic input [b_t, history, future,
+        privileged] (N, critic_dim); history_buf holds b_{t-H} .. b_{t-1}, oldest first; future (--future K) the
+        noise-free commands c_{t+4} .. c_{t+4K} (future_commands)."""
         noisy = block + self.noise_scale * (2 * torch.rand_like(block) - 1)
         hist = [self.history_buf.flatten(1)] if self.H > 0 else []
-        return torch.cat([noisy] + hist, -1), torch.cat([block] + hist + [self.privileged()], -1)
+        fut = [future_commands(self, self.K, FUTURE_SPACING)] if self.K > 0 else []
+        return torch.cat([noisy] + hist + fut, -1), torch.cat([block] + hist + fut + [self.privileged()], -1)
 
     def observations(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Current noise-free block b_t, actor input, critic input (no side effects)."""
@@ -1222,10 +1272,14 @@ class TrackingEnv:
         margin = torch.clamp(self.effort[joints] - bias.abs(), min=0.0)
         return (margin / (jt + 1e-6)).min(-1).values
 
+    def set_hand_force_range(self, lo: float, hi: float):
+        """Feasible-force fraction U(lo, hi) of the hand-force events that start from now on (--hand-force-stages)."""
+        self.hf_frac_lo, self.hf_frac_span = lo, hi - lo
+
     def _hand_force(self):
         """Events on one hand: duration U(0.5, 2) s, cooldown U(0, 0.5) s, trapezoid ramps (a quarter of the
-        duration each), a fraction U(0.05, 0.25) of the feasible force, capped at 20 N; through xfrc_applied as
-        the force at the point (force and moment about the body COM)."""
+        duration each), a fraction U(0.05, 0.25) (or the --hand-force-stages range) of the feasible force, capped
+        at 20 N; through xfrc_applied as the force at the point (force and moment about the body COM)."""
         N, dev = self.N, self.device
         self.hf_time += CONTROL_DT
         new = self.hf_time >= self.hf_dur + self.hf_cool
@@ -1237,7 +1291,8 @@ class TrackingEnv:
         self.hf_side.copy_(torch.where(new, torch.randint(0, 2, (N,), device=dev), self.hf_side))
         self.hf_dir.copy_(torch.where(new[:, None], d, self.hf_dir))
         self.hf_offset.copy_(torch.where(new[:, None], 0.02 * (2 * torch.rand(N, 3, device=dev) - 1), self.hf_offset))
-        self.hf_frac.copy_(torch.where(new, 0.05 + 0.2 * torch.rand(N, device=dev), self.hf_frac))
+        self.hf_frac.copy_(torch.where(new, self.hf_frac_lo + self.hf_frac_span * torch.rand(N, device=dev),
+                                       self.hf_frac))
         t, dur = self.hf_time, self.hf_dur
         ramp = torch.clamp(torch.minimum(t, dur - t) / (0.25 * dur), 0.0, 1.0)
         point = self.hand_force_point()
@@ -1379,44 +1434,69 @@ class HistoryEncoder(nn.Module):
     def forward(self, hist):  # (N, H*block) -> (N, 128)
         return self.net(hist.view(-1, self.history, self.block_dim).transpose(1, 2))
 
+class FutureEncoder(nn.Module):
+    """Small 1D temporal conv net over the K future command blocks (--future's and the teacher's motion encoder):
+    Conv1d(command->32, k4, s2), ELU, Conv1d(32->16, k2, s1), ELU, flatten, Linear->64, ELU for K >= 6; the
+    kernels and stride shrink so that any K >= 1 works (K = 12: lengths 12 -> 5 -> 4)."""
+    def __init__(self, command_dim: int, future: int):
+        super().__init__()
+        self.command_dim, self.future = command_dim, future
+        k1, s1 = min(4, future), (2 if future >= 6 else 1)
+        length1 = (future - k1) // s1 + 1
+        k2 = min(2, length1)
+        self.net = nn.Sequential(nn.Conv1d(command_dim, 32, k1, s1), nn.ELU(), nn.Conv1d(32, 16, k2, 1), nn.ELU(),
+                                 nn.Flatten(), nn.Linear(16 * (length1 - k2 + 1), 64), nn.ELU())
+
+    def forward(self, fut):  # (N, K*command) -> (N, 64)
+        return self.net(fut.view(-1, self.future, self.command_dim).transpose(1, 2))
+
 def mlp(inp: int, out: int) -> nn.Sequential:
     """(512, 512, 256, 128) ELU MLP, LayerNorm on the last hidden layer."""
     return nn.Sequential(nn.Linear(inp, 512), nn.ELU(), nn.Linear(512, 512), nn.ELU(), nn.Linear(512, 256), nn.ELU(),
                          nn.Linear(256, 128), nn.LayerNorm(128), nn.ELU(), nn.Linear(128, out))
 
 class Actor(nn.Module):
-    def __init__(self, block_dim: int, history: int, num_actions: int = 29, init_std: float = 1.0):
+    def __init__(self, block_dim: int, history: int, num_actions: int = 29, init_std: float = 1.0, future: int = 0):
         super().__init__()
         self.block_dim, self.history = block_dim, history
-        self.normalizer = Normalizer(block_dim * (1 + history))
+        self.future_dim = (block_dim - 93) * future  # --future K: K commands (block = [c_t, p_t], p_t is 93 wide)
+        self.normalizer = Normalizer(block_dim * (1 + history) + self.future_dim)
         self.encoder = HistoryEncoder(block_dim, history) if history > 0 else None
-        self.mlp = mlp(block_dim + (128 if history > 0 else 0), num_actions)
+        self.future_encoder = FutureEncoder(block_dim - 93, future) if future > 0 else None
+        self.mlp = mlp(block_dim + (128 if history > 0 else 0) + (64 if future > 0 else 0), num_actions)
         self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_std)))
     def forward(self, obs):  # (N, obs_dim) -> action mean (N, 29)
         x = self.normalizer(obs)
+        if self.future_encoder is not None:  # [b_t, history, future]: the future block is last
+            x, fut = x[:, : -self.future_dim], self.future_encoder(x[:, -self.future_dim :])
         cur, hist = x[:, : self.block_dim], x[:, self.block_dim :]
         if self.encoder is not None:
             cur = torch.cat([cur, self.encoder(hist)], dim=-1)
+        if self.future_encoder is not None:
+            cur = torch.cat([cur, fut], dim=-1)
         return self.mlp(cur)
 
 
 class Critic(nn.Module):
-    """Value function on [noise-free actor input, privileged]: own normalizer, own history encoder, MLP on
-    [current block, privileged, history embedding] -> 1."""
-    def __init__(self, block_dim: int, history: int, privileged_dim: int = PRIVILEGED_DIM):
+    """Value function on [noise-free actor input, privileged]: own normalizer, own history (and --future)
+    encoder, MLP on [current block, privileged, history embedding, future embedding] -> 1."""
+    def __init__(self, block_dim: int, history: int, privileged_dim: int = PRIVILEGED_DIM, future: int = 0):
         super().__init__()
         self.block_dim, self.history = block_dim, history
-        self.hist_dim = block_dim * history
-        self.normalizer = Normalizer(block_dim * (1 + history) + privileged_dim)
+        self.hist_dim, self.future_dim = block_dim * history, (block_dim - 93) * future
+        self.normalizer = Normalizer(block_dim * (1 + history) + self.future_dim + privileged_dim)
         self.encoder = HistoryEncoder(block_dim, history) if history > 0 else None
-        self.mlp = mlp(block_dim + privileged_dim + (128 if history > 0 else 0), 1)
+        self.future_encoder = FutureEncoder(block_dim - 93, future) if future > 0 else None
+        self.mlp = mlp(block_dim + privileged_dim + (128 if history > 0 else 0) + (64 if future > 0 else 0), 1)
 
     def forward(self, obs):  # (N, critic_dim) -> (N,)
         x = self.normalizer(obs)
-        b, h = self.block_dim, self.hist_dim
-        parts = [x[:, :b], x[:, b + h:]]
+        b, h, f = self.block_dim, self.hist_dim, self.future_dim
+        parts = [x[:, :b], x[:, b + h + f:]]
         if self.encoder is not None:
             parts.append(self.encoder(x[:, b:b + h]))
+        if self.future_encoder is not None:
+            parts.append(self.future_encoder(x[:, b + h:b + h + f]))
         return self.mlp(torch.cat(parts, -1)).squeeze(-1)
 
 
@@ -1461,44 +1541,14 @@ def teacher_layout(ref_vel: bool = True, history: int = 10, future: int = 12) ->
     return {"command_dim": c, "block_dim": b, "teacher_obs_dim": lo, "teacher_obs_layout": layout}
 
 
-def future_commands(env: "TrackingEnv", future: int, spacing: int, clip: Optional[torch.Tensor] = None,
-                    frame: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """(n, K * command_dim): the motion commands (eq. 1) at frames f + s, f + 2s, ..., f + Ks of each (clip, f)
-    (default: every env's current clip and frame), clamped to the clip's last frame; nearest first. Noise-free
-    (privileged); a function of the motion library alone, so it can be evaluated after the rollout too."""
-    clip = env.clip if clip is None else clip
-    frame = env.frame if frame is None else frame
-    offsets = spacing * torch.arange(1, future + 1, device=clip.device)  # (K,)
-    frames = torch.minimum(frame[:, None] + offsets, env.lib.clip_len[clip][:, None] - 1)  # (n, K)
-    ref = env.reference(clip[:, None].expand(-1, future).reshape(-1), frames.reshape(-1))
-    return env.motion_command(ref).view(clip.shape[0], future * env.command_dim)
-
-
 def teacher_input(obs: torch.Tensor, critic_obs: torch.Tensor, future: Optional[torch.Tensor], block_dim: int,
                   history: int, teacher_history: int) -> torch.Tensor:
-    """[c_t, p_t, privileged, history, future] from the env's actor input [noisy b_t, history (H blocks)], its
-    critic input [b_t, history, privileged] and future_commands(). A teacher with fewer history steps than the
-    env gets the most recent teacher_history blocks."""
-    hist = obs[:, block_dim + (history - teacher_history) * block_dim:]  # (N, teacher_history * block)
+    """[c_t, p_t, privileged, history, future] from the env's actor input [noisy b_t, history (H blocks), the
+    student's --future block if any], its critic input [b_t, history, ..., privileged] and future_commands(). A
+    teacher with fewer history steps than the env gets the most recent teacher_history blocks."""
+    hist = obs[:, block_dim + (history - teacher_history) * block_dim:block_dim * (1 + history)]  # (N, tH * block)
     parts = [obs[:, :block_dim], critic_obs[:, -PRIVILEGED_DIM:], hist] + ([future] if future is not None else [])
     return torch.cat(parts, -1)
-
-
-class FutureEncoder(nn.Module):
-    """Small 1D temporal conv net over the K future command blocks (the teacher's motion encoder):
-    Conv1d(command->32, k4, s2), ELU, Conv1d(32->16, k2, s1), ELU, flatten, Linear->64, ELU for K >= 6; the
-    kernels and stride shrink so that any K >= 1 works (K = 12: lengths 12 -> 5 -> 4)."""
-    def __init__(self, command_dim: int, future: int):
-        super().__init__()
-        self.command_dim, self.future = command_dim, future
-        k1, s1 = min(4, future), (2 if future >= 6 else 1)
-        length1 = (future - k1) // s1 + 1
-        k2 = min(2, length1)
-        self.net = nn.Sequential(nn.Conv1d(command_dim, 32, k1, s1), nn.ELU(), nn.Conv1d(32, 16, k2, 1), nn.ELU(),
-                                 nn.Flatten(), nn.Linear(16 * (length1 - k2 + 1), 64), nn.ELU())
-
-    def forward(self, fut):  # (N, K*command) -> (N, 64)
-        return self.net(fut.view(-1, self.future, self.command_dim).transpose(1, 2))
 
 
 class TeacherActor(nn.Module):
@@ -1536,9 +1586,17 @@ def diag_gaussian_kl(mu_p, std_p, mu_q, std_q) -> torch.Tensor:
 
 def kl_lambda(iteration: int, iterations: int, start: float = 0.1, end: float = 0.07) -> float:
     """lambda at student iteration `iteration` (0-based) of `iterations`: linear from start (first) to end (last),
-    held at end afterwards (paper: 0.1 -> 0.07 over student training)."""
+    held at end afterwards (paper: 0.1 -> 0.07 over student training). --distill action anneals its beta with it."""
     frac = min(max(iteration / max(iterations - 1, 1), 0.0), 1.0)
     return start + (end - start) * frac
+
+
+def action_matching(mu_student: torch.Tensor, mu_teacher: torch.Tensor, kind: str = "mse") -> torch.Tensor:
+    """Behaviour cloning term of --distill action between the mean actions (n, 29): mean over batch and joints of
+    (mu_s - mu_t)^2 (mse) or of the Huber loss with delta 1 (0.5 d^2 for |d| <= 1, |d| - 0.5 beyond)."""
+    if kind == "huber":
+        return nn.functional.huber_loss(mu_student, mu_teacher, delta=1.0)
+    return nn.functional.mse_loss(mu_student, mu_teacher)
 
 
 def teacher_meta(args: Args) -> dict:
@@ -1622,11 +1680,13 @@ def ppo_loss(actor, critic, mb: dict, args: Args):
 
 
 def ppo_update(actor, critic, optimizer, batch: dict, args: Args, lr: float, world_size: int = 1,
-               kl_coef: float = 0.0) -> tuple[dict, float]:
+               kl_coef: float = 0.0, action_coef: float = 0.0) -> tuple[dict, float]:
     """update_epochs x num_minibatches of clipped PPO on a flattened batch
     {obs, critic_obs, actions, logprobs, mu, sigma, advantages, returns, values}. Returns (stats, new lr).
     Student stage: the batch also holds the frozen teacher's distribution at the same states (teacher_mu (n, 29),
-    teacher_sigma (n, 29)), and the loss adds kl_coef * KL(pi_student || pi_teacher) on each mini-batch."""
+    teacher_sigma (n, 29)), and the loss adds, on each mini-batch, kl_coef * KL(pi_student || pi_teacher)
+    (--distill kl) or action_coef * action_matching(mu_student, mu_teacher) (--distill action); both terms are
+    logged (loss/teacher_kl, loss/action_matching) whichever is trained."""
     distill = "teacher_mu" in batch  # student stage
     n = batch["obs"].shape[0]
     mb = n // args.num_minibatches
@@ -1656,7 +1716,11 @@ def ppo_update(actor, critic, optimizer, batch: dict, args: Args, lr: float, wor
             pg, v_loss, entropy = parts
             if distill:  # L_student = L_PPO + lambda KL(pi_student || pi_teacher) (closed form, summed over actions)
                 teacher_kl = diag_gaussian_kl(mu, sigma, batch["teacher_mu"][idx], batch["teacher_sigma"][idx]).mean()
-                loss = loss + kl_coef * teacher_kl
+                bc = action_matching(mu, batch["teacher_mu"][idx], args.distill_loss)
+                if args.distill == "kl":
+                    loss = loss + kl_coef * teacher_kl
+                else:  # L_student = L_PPO + beta action_matching(mu_student, mu_teacher)
+                    loss = loss + action_coef * bc
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if world_size > 1:  # gradients all-reduced (mean) over ranks
@@ -1679,6 +1743,7 @@ def ppo_update(actor, critic, optimizer, batch: dict, args: Args, lr: float, wor
                 stats["charts/lr_mean"] += lr  # the rule adapts per mini-batch: log the mean it used
                 if distill:
                     stats["loss/teacher_kl"] = stats.get("loss/teacher_kl", 0.0) + teacher_kl.detach()
+                    stats["loss/action_matching"] = stats.get("loss/action_matching", 0.0) + bc.detach()
             count += 1
     return {k: float(v) / count for k, v in stats.items()}, lr
 
@@ -1702,14 +1767,15 @@ def compute_gae(rewards, values, dones, last_value, gamma, lam):
 # CHECKPOINTS AND ONNX EXPORT (SPEC "Checkpoint")
 # ======================================================================================================
 def checkpoint_meta(args: Args) -> dict:
-    prof, lay = actuation_profile(args.actuation), obs_layout(args.ref_vel, args.history)
+    prof, lay = actuation_profile(args.actuation), obs_layout(args.ref_vel, args.history, args.future)
     return {"joint_names": JOINT_NAMES, "tracked_bodies": TRACKED_BODIES, "anchor_body": "pelvis",
             "physics_dt": PHYSICS_DT, "control_dt": CONTROL_DT, "decimation": DECIMATION, "actuation": args.actuation,
             "kp": prof["kp"].tolist(), "kd": prof["kd"].tolist(), "action_scale": prof["action_scale"].tolist(),
             "effort_limit": prof["effort_limit"].tolist(), "default_joint_pos": DEFAULT_JOINT_POS.tolist(),
             "residual": args.residual, "ref_vel": args.ref_vel, "history": args.history,
             "command_dim": lay["command_dim"], "block_dim": lay["block_dim"], "obs_dim": lay["obs_dim"],
-            "obs_layout": lay["obs_layout"], "privileged_dim": PRIVILEGED_DIM}
+            "obs_layout": lay["obs_layout"], "privileged_dim": PRIVILEGED_DIM,
+            **({"future": args.future, "future_spacing": FUTURE_SPACING} if args.future > 0 else {})}
 
 
 def save_checkpoint(path: Path, payload: dict):
@@ -1736,7 +1802,7 @@ def export_onnx(ckpt_path: str) -> Path:
     import onnx
     ck = read_checkpoint(ckpt_path)
     meta = ck["meta"]
-    actor = Actor(meta["block_dim"], meta["history"])
+    actor = Actor(meta["block_dim"], meta["history"], future=meta.get("future", 0))
     actor.load_state_dict(ck["actor"])
     actor.eval()
     out = Path(ckpt_path).with_suffix(".onnx")
@@ -1760,6 +1826,8 @@ def export_onnx(ckpt_path: str) -> Path:
              "body_names": ",".join(meta["tracked_bodies"]), "root_body_name": "pelvis",
              "effort_limit": csv_(meta["effort_limit"]), "history_length": str(meta["history"]),
              "actuation": meta["actuation"], "format": ck.get("format", "yahmp-1")}
+    if meta.get("future", 0) > 0:  # --future K: the future block's length and spacing (YAHMP-Future)
+        props.update({"future_length": str(meta["future"]), "future_spacing": str(meta["future_spacing"])})
     del model.metadata_props[:]
     for k, v in props.items():
         p = model.metadata_props.add()
@@ -1771,6 +1839,32 @@ def export_onnx(ckpt_path: str) -> Path:
 # ======================================================================================================
 # MAIN: the training loop (CleanRL skeleton)
 # ======================================================================================================
+def parse_hand_force_stages(spec: str) -> list[tuple[int, float, float]]:
+    """'S:LO,HI S:LO,HI ...' -> [(S, LO, HI), ...]: S PPO iterations, strictly increasing from 0; 0 <= LO <= HI <= 1
+    (fractions of the feasible force). A malformed spec is a one-line error."""
+    stages = []
+    for item in spec.replace(";", " ").split():
+        try:
+            s, rng = item.split(":")
+            lo, hi = (float(v) for v in rng.split(","))
+            stages.append((int(s), lo, hi))
+        except ValueError:
+            raise SystemExit(f"error: --hand-force-stages: {item!r} is not STEP:LOW,HIGH (e.g. 4000:0.0,0.6)")
+    if not stages or stages[0][0] != 0:
+        raise SystemExit(f"error: --hand-force-stages {spec!r}: the first stage must start at iteration 0")
+    for (s0, _, _), (s1, lo, hi) in zip([(-1, 0, 0)] + stages[:-1], stages):
+        if s1 <= s0:
+            raise SystemExit(f"error: --hand-force-stages {spec!r}: stage iterations must increase ({s0}, {s1})")
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise SystemExit(f"error: --hand-force-stages {spec!r}: need 0 <= LOW <= HIGH <= 1 in {s1}:{lo},{hi}")
+    return stages
+
+
+def hand_force_range(stages: list[tuple[int, float, float]], iteration: int) -> tuple[float, float]:
+    """(LO, HI) of the last stage that started at or before `iteration` (0-based PPO iteration)."""
+    return next((lo, hi) for s, lo, hi in reversed(stages) if iteration >= s)
+
+
 def validate(args: Args):
     if args.history != 0 and args.history < 4:
         raise SystemExit("error: --history must be 0 or >= 4 (the conv encoder needs 4 steps)")
@@ -1780,6 +1874,14 @@ def validate(args: Args):
         raise SystemExit("error: num_envs x num_steps must be divisible by --num-minibatches")
     if args.teacher_future < 0 or args.teacher_future_spacing < 1:
         raise SystemExit("error: --teacher-future must be >= 0 and --teacher-future-spacing >= 1")
+    if args.future < 0:
+        raise SystemExit("error: --future must be >= 0 (0 = no future commands)")
+    if args.hand_force_stages is not None:
+        if not args.hand_force:
+            raise SystemExit("error: --hand-force-stages needs --hand-force")
+        parse_hand_force_stages(args.hand_force_stages)
+    if (args.kl_coef_iterations is not None and args.kl_coef_iterations < 1) or args.action_coef_iterations < 1:
+        raise SystemExit("error: --kl-coef-iterations and --action-coef-iterations must be >= 1")
     if args.stage == "student" and not args.teacher and not args.resume:
         raise SystemExit("error: --stage student needs --teacher CKPT (the teacher/checkpoint.pt of --stage teacher)")
 
@@ -1837,7 +1939,7 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
     else:  # the student's input: yahmp_ppo.py's actor input; the teacher's future settings from its checkpoint
         future, spacing, teacher_H = tmeta["teacher_future"], tmeta["teacher_future_spacing"], tmeta["history"]
         fmt, meta = "yahmp-1", checkpoint_meta(args)
-        obs_dim = obs_layout(args.ref_vel, args.history)["obs_dim"]
+        obs_dim = obs_layout(args.ref_vel, args.history, args.future)["obs_dim"]
 
     def teacher_obs(obs, critic_obs, clip=None, frame=None):
         """The teacher's input from the env's actor and critic inputs and the future commands of (clip, frame)
@@ -1865,8 +1967,10 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
         net = TeacherActor(env.block_dim, args.history, env.command_dim, future, init_std=args.init_std)
         actor = layer_init(net, head_gain=0.01).to(device)
     else:
-        actor = layer_init(Actor(env.block_dim, args.history, init_std=args.init_std), head_gain=0.01).to(device)
-    critic = layer_init(Critic(env.block_dim, args.history), head_gain=1.0).to(device)
+        actor = layer_init(Actor(env.block_dim, args.history, init_std=args.init_std, future=args.future),
+                           head_gain=0.01).to(device)
+    critic = layer_init(Critic(env.block_dim, args.history, future=args.future), head_gain=1.0).to(device)
+    hf_stages = parse_hand_force_stages(args.hand_force_stages) if args.hand_force_stages else None
     if world_size > 1:  # identical initial parameters on every rank
         for p in list(actor.parameters()) + list(critic.parameters()) + list(actor.buffers()) + list(critic.buffers()):
             torch.distributed.broadcast(p.data, 0)
@@ -1938,6 +2042,8 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
             t_split = time.perf_counter()
         t_iter = time.time()
         t_collect = time.time()
+        if hf_stages is not None:  # hand-force curriculum: the fraction range of this iteration's stage
+            env.set_hand_force_range(*hand_force_range(hf_stages, iteration))
         # ======================= ROLLOUT =======================
         with torch.no_grad():
             for step in range(T):
@@ -2000,9 +2106,10 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
             last_value = critic(critic_obs)
             adv, ret = compute_gae(buf["rewards"], buf["values"], buf["dones"], last_value, args.gamma, args.gae_lambda)
             flat["returns"] = ret.flatten()
-            lam = 0.0
+            lam = beta = 0.0
             if teacher is not None:  # the frozen teacher's distribution at the batch states (inference mode, in
                 # mini-batch-sized chunks; its std is a constant); lambda linear 0.1 -> 0.07 over the iterations
+                # (--distill kl), or beta linear 1.0 -> 0.0 over 10,000 iterations (--distill action)
                 flat["teacher_mu"] = torch.empty(T * N, 29, device=device)
                 clip, frame = buf["clip"].flatten(), buf["frame"].flatten()
                 for chunk in torch.arange(T * N, device=device).chunk(args.num_minibatches):
@@ -2011,10 +2118,15 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
                         t_mu = teacher(t_obs)
                     flat["teacher_mu"][chunk] = t_mu
                 flat["teacher_sigma"] = teacher.log_std.exp().expand_as(flat["teacher_mu"])
-                lam = kl_lambda(iteration, start_iter + iterations, args.kl_coef_start, args.kl_coef_end)
+                if args.distill == "kl":
+                    lam = kl_lambda(iteration, args.kl_coef_iterations or start_iter + iterations, args.kl_coef_start,
+                                    args.kl_coef_end)
+                else:
+                    beta = kl_lambda(iteration, args.action_coef_iterations, args.action_coef_start,
+                                     args.action_coef_end)
             a = adv.flatten()
             flat["advantages"] = (a - a.mean()) / (a.std() + 1e-8)
-        stats, lr = ppo_update(actor, critic, optimizer, flat, args, lr, world_size, kl_coef=lam)
+        stats, lr = ppo_update(actor, critic, optimizer, flat, args, lr, world_size, kl_coef=lam, action_coef=beta)
         t_learn = time.time() - t_learn
         if timed:
             sync()
@@ -2042,12 +2154,17 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
                        "charts/time_collection_s": t_collect, "charts/time_learning_s": t_learn,
                        "charts/action_std": float(actor.log_std.detach().exp().mean()),
                        "charts/sampling_entropy": float(env.sampler.entropy())}
-            if teacher is not None:
-                scalars["charts/kl_coef"] = lam
+            if teacher is not None:  # the coefficient of the term the student trains with
+                scalars.update({"charts/kl_coef": lam} if args.distill == "kl" else {"charts/action_coef": beta})
+            if hf_stages is not None:
+                scalars["charts/hand_force_frac_low"] = env.hf_frac_lo
+                scalars["charts/hand_force_frac_high"] = env.hf_frac_lo + env.hf_frac_span
             for k, v in scalars.items():
                 writer.add_scalar(k, v, it_done)
             eta = (start_iter + iterations - it_done) * (sum(it_times[-10:]) / len(it_times[-10:]))
-            distill = f"tkl {stats['loss/teacher_kl']:.4f} lam {lam:.3f} | " if teacher is not None else ""
+            distill = "" if teacher is None else (f"tkl {stats['loss/teacher_kl']:.4f} lam {lam:.3f} | "
+                                                  if args.distill == "kl" else
+                                                  f"bc {stats['loss/action_matching']:.4f} beta {beta:.3f} | ")
             print(f"[{stage}] it {it_done:6d}/{start_iter + iterations} | steps {env_steps:.3g} | {sps:8.0f} sps | "
                   f"ret {mean_ret:7.3f} | ep {es['episode/length_s']:5.2f} s | "
                   f"e_body {es['tracking/e_bodies_p']:.3f} m | "
