@@ -186,24 +186,46 @@ class HistoryEncoder(nn.Module):
     def forward(self, hist):  # (N, H*block) -> (N, 128)
         return self.net(hist.view(-1, self.history, self.block_dim).transpose(1, 2))
 
+class FutureEncoder(nn.Module):
+    """Small 1D temporal conv net over the K future command blocks (--future's and the teacher's motion encoder):
+    Conv1d(command->32, k4, s2), ELU, Conv1d(32->16, k2, s1), ELU, flatten, Linear->64, ELU for K >= 6; the
+    kernels and stride shrink so that any K >= 1 works (K = 12: lengths 12 -> 5 -> 4)."""
+    def __init__(self, command_dim: int, future: int):
+        super().__init__()
+        self.command_dim, self.future = command_dim, future
+        k1, s1 = min(4, future), (2 if future >= 6 else 1)
+        length1 = (future - k1) // s1 + 1
+        k2 = min(2, length1)
+        self.net = nn.Sequential(nn.Conv1d(command_dim, 32, k1, s1), nn.ELU(), nn.Conv1d(32, 16, k2, 1), nn.ELU(),
+                                 nn.Flatten(), nn.Linear(16 * (length1 - k2 + 1), 64), nn.ELU())
+
+    def forward(self, fut):  # (N, K*command) -> (N, 64)
+        return self.net(fut.view(-1, self.future, self.command_dim).transpose(1, 2))
+
 def mlp(inp: int, out: int) -> nn.Sequential:
     """(512, 512, 256, 128) ELU MLP, LayerNorm on the last hidden layer."""
     return nn.Sequential(nn.Linear(inp, 512), nn.ELU(), nn.Linear(512, 512), nn.ELU(), nn.Linear(512, 256), nn.ELU(),
                          nn.Linear(256, 128), nn.LayerNorm(128), nn.ELU(), nn.Linear(128, out))
 
 class Actor(nn.Module):
-    def __init__(self, block_dim: int, history: int, num_actions: int = 29, init_std: float = 1.0):
+    def __init__(self, block_dim: int, history: int, num_actions: int = 29, init_std: float = 1.0, future: int = 0):
         super().__init__()
         self.block_dim, self.history = block_dim, history
-        self.normalizer = Normalizer(block_dim * (1 + history))
+        self.future_dim = (block_dim - 93) * future  # --future K: K commands (block = [c_t, p_t], p_t is 93 wide)
+        self.normalizer = Normalizer(block_dim * (1 + history) + self.future_dim)
         self.encoder = HistoryEncoder(block_dim, history) if history > 0 else None
-        self.mlp = mlp(block_dim + (128 if history > 0 else 0), num_actions)
+        self.future_encoder = FutureEncoder(block_dim - 93, future) if future > 0 else None
+        self.mlp = mlp(block_dim + (128 if history > 0 else 0) + (64 if future > 0 else 0), num_actions)
         self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_std)))
     def forward(self, obs):  # (N, obs_dim) -> action mean (N, 29)
         x = self.normalizer(obs)
+        if self.future_encoder is not None:  # [b_t, history, future]: the future block is last
+            x, fut = x[:, : -self.future_dim], self.future_encoder(x[:, -self.future_dim :])
         cur, hist = x[:, : self.block_dim], x[:, self.block_dim :]
         if self.encoder is not None:
             cur = torch.cat([cur, self.encoder(hist)], dim=-1)
+        if self.future_encoder is not None:
+            cur = torch.cat([cur, fut], dim=-1)
         return self.mlp(cur)
 
 
@@ -301,8 +323,11 @@ def proprioception(state: dict, last_action: np.ndarray, q_nom: np.ndarray) -> n
 
 
 def build_observation(state: dict, ref_frame: dict, last_action: np.ndarray, history: Optional[np.ndarray], *,
-                      q_nom: np.ndarray = DEFAULT_JOINT_POS, ref_vel: bool = True, history_len: int = 10):
-    """Actor input [c_t, p_t, b_{t-H} .. b_{t-1}] (eq. 3; history oldest first, time-major) -> (obs, new_history).
+                      q_nom: np.ndarray = DEFAULT_JOINT_POS, ref_vel: bool = True, history_len: int = 10,
+                      future_frames: Optional[list] = None):
+    """Actor input [c_t, p_t, b_{t-H} .. b_{t-1}] (eq. 3; history oldest first, time-major) -> (obs, new_history),
+    followed, for a --future K policy, by the commands of the K reference frames ahead (future_frames, nearest
+    first: ReferencePlayer.ahead).
 
     state: quat (4, w,x,y,z) and gyro (3) of the pelvis IMU, q and dq (29) of the motors. ref_frame: joint_pos,
     joint_vel (29), root_pos (3), root_quat (4), root_lin_vel_w, root_ang_vel_w (3, world). history: (H, block)
@@ -311,7 +336,8 @@ def build_observation(state: dict, ref_frame: dict, last_action: np.ndarray, his
     block = np.concatenate([motion_command(ref_frame, ref_vel), proprioception(state, last_action, q_nom)])
     if history is None:
         history = np.repeat(block[None], history_len, axis=0)
-    obs = np.concatenate([block, history.reshape(-1)]).astype(np.float32)
+    fut = [motion_command(f, ref_vel) for f in future_frames] if future_frames else []
+    obs = np.concatenate([block, history.reshape(-1)] + fut).astype(np.float32)
     new_history = np.concatenate([history[1:], block[None]], axis=0) if len(history) else history
     return obs, new_history
 
@@ -342,7 +368,7 @@ class Policy:
             m[k] = np.asarray(m[k], np.float32)
             if m[k].shape != (NUM_JOINTS,):
                 raise SystemExit(f"error: {args.ckpt or args.onnx}: {k} must have 29 values")
-        expect = m["block_dim"] * (1 + m["history"])
+        expect = m["block_dim"] * (1 + m["history"]) + (m["block_dim"] - 93) * int(m.get("future", 0))
         if m["obs_dim"] != expect or m["block_dim"] != (64 if m["ref_vel"] else 35) + 93:
             raise SystemExit(f"error: {args.ckpt or args.onnx}: observation layout {m['obs_dim']} is not ours")
 
@@ -354,7 +380,7 @@ class Policy:
         if not isinstance(ckpt, dict) or ckpt.get("format") != "yahmp-1":
             raise SystemExit(f"error: {path}: not a yahmp-1 checkpoint")
         meta = dict(ckpt["meta"])
-        self.actor = Actor(meta["block_dim"], meta["history"])
+        self.actor = Actor(meta["block_dim"], meta["history"], future=meta.get("future", 0))
         self.actor.load_state_dict(ckpt["actor"])
         self.actor.eval()
         self.meta = meta
@@ -392,6 +418,9 @@ class Policy:
                     "obs_dim": int(md.get("observation_dim", hist[1])),
                     "physics_dt": float(md.get("physics_dt", PHYSICS_DT)),
                     "control_dt": float(md.get("control_dt", CONTROL_DT))}
+            if "future" in layout:  # --future K of yahmp_ppo.py: K commands after the history
+                meta["future"] = (int(layout["future"][1]) - int(layout["future"][0])) // (block - 93)
+                meta["future_spacing"] = int(md.get("future_spacing", 4))
             if float(md.get("action_offset", "0") or 0) != 0:
                 raise SystemExit(f"error: {path}: non-zero action_offset is not supported")
         so = ort.SessionOptions()
@@ -531,6 +560,12 @@ class ReferencePlayer:
     def first_frame(self) -> dict:
         return self._at(self._prep(self.clips[0]), 0)
 
+    def ahead(self, future: int, spacing: int) -> list[dict]:
+        """The frames spacing, 2 spacing, ..., K spacing steps ahead in the playing segment, clamped to its last
+        frame (the clip's end, as in training); what a --future K policy sees."""
+        last = len(self.seg["joint_pos"]) - 1
+        return [self._at(self.seg, min(self.i + spacing * j, last)) for j in range(1, future + 1)]
+
     def advance(self):
         if self.i + 1 < len(self.seg["joint_pos"]):
             self.i += 1
@@ -657,6 +692,7 @@ class Controller:
         self.kp, self.kd, self.alpha = m["kp"], m["kd"], m["action_scale"]
         self.q_nom, self.residual, self.ref_vel, self.history_len = \
             m["default_joint_pos"], bool(m["residual"]), bool(m["ref_vel"]), int(m["history"])
+        self.future, self.future_spacing = int(m.get("future", 0)), int(m.get("future_spacing", 4))
         self.lo, self.hi = joint_range[:, 0].astype(np.float32), joint_range[:, 1].astype(np.float32)
         self.start_combo, self.estop_combo = parse_combo(args.start), parse_combo(args.estop)
         self.end_hold_s = args.end_hold_s if args.end_hold_s is not None else (2.0 if args.autostart else math.inf)
@@ -771,8 +807,9 @@ class Controller:
         """Observation (eqs. 1-3) -> action -> joint target (eqs. 4-6); advances the reference by one frame."""
         ref = self.player.frame()
         t0 = time.perf_counter()
+        ahead = self.player.ahead(self.future, self.future_spacing) if self.future > 0 else None
         obs, new_hist = build_observation(st, ref, self.last_action, self.history, q_nom=self.q_nom,
-                                          ref_vel=self.ref_vel, history_len=self.history_len)
+                                          ref_vel=self.ref_vel, history_len=self.history_len, future_frames=ahead)
         action = self.policy(obs) if np.isfinite(obs).all() else None
         self.compute_s.append(time.perf_counter() - t0)
         if action is None or not np.isfinite(action).all():

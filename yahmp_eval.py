@@ -312,12 +312,22 @@ def proprioception(qpos, qvel, last_action, q_nom) -> np.ndarray:
     return np.concatenate([qvel[:, 3:6], grav, qpos[:, 7:] - q_nom, qvel[:, 6:], last_action], 1).astype(np.float32)
 
 
-def obs_layout(ref_vel: bool, history: int) -> dict:
+def obs_layout(ref_vel: bool, history: int, future: int = 0) -> dict:
     c = 64 if ref_vel else 35
     b = c + 93
-    return {"command": [0, c], "base_ang_vel": [c, c + 3], "projected_gravity": [c + 3, c + 6],
-            "joint_pos": [c + 6, c + 35], "joint_vel": [c + 35, c + 64], "actions": [c + 64, b],
-            "history": [b, b * (1 + history)]}
+    lay = {"command": [0, c], "base_ang_vel": [c, c + 3], "projected_gravity": [c + 3, c + 6],
+           "joint_pos": [c + 6, c + 35], "joint_vel": [c + 35, c + 64], "actions": [c + 64, b],
+           "history": [b, b * (1 + history)]}
+    if future > 0:  # --future K of yahmp_ppo.py: c_{t+s} .. c_{t+Ks} after the history
+        lay["future"] = [b * (1 + history), b * (1 + history) + c * future]
+    return lay
+
+
+def future_block(cmd: np.ndarray, k: int, future: int, spacing: int) -> np.ndarray:
+    """(..., K * c): the commands c_{k+s}, ..., c_{k+Ks} of a (..., T, c) command array (one clip, or clips padded
+    with their last frame), frames clamped to the last one, nearest first: yahmp_ppo.py's future_commands."""
+    idx = np.minimum(k + spacing * np.arange(1, future + 1), cmd.shape[-2] - 1)
+    return cmd[..., idx, :].reshape(*cmd.shape[:-2], future * cmd.shape[-1])
 
 
 class History:
@@ -374,24 +384,46 @@ class HistoryEncoder(nn.Module):
     def forward(self, hist):  # (N, H*block) -> (N, 128)
         return self.net(hist.view(-1, self.history, self.block_dim).transpose(1, 2))
 
+class FutureEncoder(nn.Module):
+    """Small 1D temporal conv net over the K future command blocks (--future's and the teacher's motion encoder):
+    Conv1d(command->32, k4, s2), ELU, Conv1d(32->16, k2, s1), ELU, flatten, Linear->64, ELU for K >= 6; the
+    kernels and stride shrink so that any K >= 1 works (K = 12: lengths 12 -> 5 -> 4)."""
+    def __init__(self, command_dim: int, future: int):
+        super().__init__()
+        self.command_dim, self.future = command_dim, future
+        k1, s1 = min(4, future), (2 if future >= 6 else 1)
+        length1 = (future - k1) // s1 + 1
+        k2 = min(2, length1)
+        self.net = nn.Sequential(nn.Conv1d(command_dim, 32, k1, s1), nn.ELU(), nn.Conv1d(32, 16, k2, 1), nn.ELU(),
+                                 nn.Flatten(), nn.Linear(16 * (length1 - k2 + 1), 64), nn.ELU())
+
+    def forward(self, fut):  # (N, K*command) -> (N, 64)
+        return self.net(fut.view(-1, self.future, self.command_dim).transpose(1, 2))
+
 def mlp(inp: int, out: int) -> nn.Sequential:
     """(512, 512, 256, 128) ELU MLP, LayerNorm on the last hidden layer."""
     return nn.Sequential(nn.Linear(inp, 512), nn.ELU(), nn.Linear(512, 512), nn.ELU(), nn.Linear(512, 256), nn.ELU(),
                          nn.Linear(256, 128), nn.LayerNorm(128), nn.ELU(), nn.Linear(128, out))
 
 class Actor(nn.Module):
-    def __init__(self, block_dim: int, history: int, num_actions: int = 29, init_std: float = 1.0):
+    def __init__(self, block_dim: int, history: int, num_actions: int = 29, init_std: float = 1.0, future: int = 0):
         super().__init__()
         self.block_dim, self.history = block_dim, history
-        self.normalizer = Normalizer(block_dim * (1 + history))
+        self.future_dim = (block_dim - 93) * future  # --future K: K commands (block = [c_t, p_t], p_t is 93 wide)
+        self.normalizer = Normalizer(block_dim * (1 + history) + self.future_dim)
         self.encoder = HistoryEncoder(block_dim, history) if history > 0 else None
-        self.mlp = mlp(block_dim + (128 if history > 0 else 0), num_actions)
+        self.future_encoder = FutureEncoder(block_dim - 93, future) if future > 0 else None
+        self.mlp = mlp(block_dim + (128 if history > 0 else 0) + (64 if future > 0 else 0), num_actions)
         self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_std)))
     def forward(self, obs):  # (N, obs_dim) -> action mean (N, 29)
         x = self.normalizer(obs)
+        if self.future_encoder is not None:  # [b_t, history, future]: the future block is last
+            x, fut = x[:, : -self.future_dim], self.future_encoder(x[:, -self.future_dim :])
         cur, hist = x[:, : self.block_dim], x[:, self.block_dim :]
         if self.encoder is not None:
             cur = torch.cat([cur, self.encoder(hist)], dim=-1)
+        if self.future_encoder is not None:
+            cur = torch.cat([cur, fut], dim=-1)
         return self.mlp(cur)
 
 
@@ -401,7 +433,7 @@ def check_meta(meta: dict, source: str) -> None:
         raise EvalError(f"{source}: joint_names differ from the model")
     if abs(meta["physics_dt"] - PHYSICS_DT) > 1e-9 or abs(meta["control_dt"] - CONTROL_DT) > 1e-9:
         raise EvalError(f"{source}: dt {meta['physics_dt']}/{meta['control_dt']} != {PHYSICS_DT}/{CONTROL_DT}")
-    want = obs_layout(meta["ref_vel"], meta["history"])
+    want = obs_layout(meta["ref_vel"], meta["history"], meta.get("future", 0))
     if {k: list(v) for k, v in meta["obs_layout"].items()} != want:
         raise EvalError(f"{source}: observation layout {meta['obs_layout']} != {want}")
     for k in ("kp", "kd", "action_scale", "effort_limit", "default_joint_pos"):
@@ -422,7 +454,7 @@ class TorchPolicy:
         meta = dict(ck["meta"])
         check_meta(meta, path)
         self.meta = meta
-        self.actor = Actor(meta["block_dim"], meta["history"])
+        self.actor = Actor(meta["block_dim"], meta["history"], future=meta.get("future", 0))
         self.actor.load_state_dict(ck["actor"])
         self.actor.eval()
         self.device = "cpu"
@@ -457,7 +489,9 @@ def onnx_meta(path: str) -> dict:
             "residual": md["action_semantics"] == "residual_joint_position", "ref_vel": cmd == 64, "history": hist,
             "command_dim": cmd, "block_dim": layout["command"][1] + 93 if "actions" in layout else None,
             "obs_dim": int(md["observation_dim"]), "obs_layout": layout, "actuation": "mechanics",
-            "motion_command_class": md.get("motion_command_class", "")}
+            "motion_command_class": md.get("motion_command_class", ""),
+            **({"future": (layout["future"][1] - layout["future"][0]) // cmd,
+                "future_spacing": int(md.get("future_spacing", 4))} if "future" in layout else {})}
 
 
 class OnnxPolicy:
@@ -562,7 +596,10 @@ def rollout_mujoco(m: mujoco.MjModel, clip: dict, policy, meta: dict, keep_actio
         block = np.concatenate([cmd[k:k + 1], proprioception(d.qpos[None], d.qvel[None], last_action, q_nom)], 1)
         if k == 0:
             hist.reset(block)
-        a = policy(hist.actor_input(block))  # (1, 29)
+        obs = hist.actor_input(block)
+        if meta.get("future", 0) > 0:  # --future K: the commands ahead in the clip
+            obs = np.concatenate([obs, future_block(cmd, k, meta["future"], meta["future_spacing"])[None]], 1)
+        a = policy(obs)  # (1, 29)
         base = clip["joint_pos"][k] if meta["residual"] else q_nom
         d.ctrl[:] = base + alpha * a[0]
         last_action = a
@@ -1045,7 +1082,10 @@ def rollout_warp(m: mujoco.MjModel, clips: list[dict], policy, meta: dict, devic
             block = np.concatenate([cmd[:, k], proprioception(qpos, qvel, last_action, q_nom)], 1)
             if k == 0:
                 hist.reset(block)
-            a = policy(hist.actor_input(block))  # (N, 29)
+            obs = hist.actor_input(block)
+            if meta.get("future", 0) > 0:  # --future K: the commands ahead (padding repeats each clip's last frame)
+                obs = np.concatenate([obs, future_block(cmd, k, meta["future"], meta["future_spacing"])], 1)
+            a = policy(obs)  # (N, 29)
             base = q_ref[:, k] if meta["residual"] else q_nom
             ctrl = np.where(done[:, None], ctrl, base + alpha * a)  # frozen worlds keep their last targets
             last_action = np.where(done[:, None], last_action, a)
