@@ -78,11 +78,12 @@ FLAG_SETS = [
     {},  # nominal
     {"ref_vel": False, "history": 20, "residual": False, "actuation": "stiff", "hand_force": True},
     {"history": 0},
+    {"future": 3, "hand_force": True, "hand_force_stages": "0:0.0,0.5"},  # YAHMP-Future
 ]
 
 
 # ------------------------------------------------------------------------------------------------ student = PPO
-@pytest.mark.parametrize("flags", FLAG_SETS, ids=["nominal", "variants", "no-history"])
+@pytest.mark.parametrize("flags", FLAG_SETS, ids=["nominal", "variants", "no-history", "future"])
 def test_student_observations_equal_ppo_bit_for_bit(motions, flags):
     """Same seed, same flags, same actions: yahmp_ppo.py's actor input (the student's) and critic input are
     identical bit for bit in both scripts, at reset and over steps with resets, noise, pushes and hand forces."""
@@ -102,18 +103,18 @@ def test_student_observations_equal_ppo_bit_for_bit(motions, flags):
             assert torch.equal(a, b)
         n_done += int((out_p[3] | out_p[4]).sum())
     assert n_done > 0  # resets happened along the way
-    lay = P.obs_layout(flags.get("ref_vel", True), flags.get("history", 10))
+    lay = P.obs_layout(flags.get("ref_vel", True), flags.get("history", 10), flags.get("future", 0))
     assert env_p.obs_dim == env_s.obs_dim == lay["obs_dim"]
 
 
-@pytest.mark.parametrize("flags", FLAG_SETS, ids=["nominal", "variants", "no-history"])
+@pytest.mark.parametrize("flags", FLAG_SETS, ids=["nominal", "variants", "no-history", "future"])
 def test_student_checkpoint_meta_and_actor_equal_ppo(flags):
     """The student's checkpoint meta and Actor are yahmp_ppo.py's (same layout, gains, state_dict, outputs)."""
     assert TS.checkpoint_meta(TS.Args(**flags)) == P.checkpoint_meta(P.Args(**flags))
-    lay = P.obs_layout(flags.get("ref_vel", True), flags.get("history", 10))
+    lay = P.obs_layout(flags.get("ref_vel", True), flags.get("history", 10), flags.get("future", 0))
     torch.manual_seed(0)
-    a_p = P.Actor(lay["block_dim"], flags.get("history", 10))
-    a_s = TS.Actor(lay["block_dim"], flags.get("history", 10), init_std=0.4)
+    a_p = P.Actor(lay["block_dim"], flags.get("history", 10), future=flags.get("future", 0))
+    a_s = TS.Actor(lay["block_dim"], flags.get("history", 10), init_std=0.4, future=flags.get("future", 0))
     a_s.load_state_dict(a_p.state_dict())
     x = torch.randn(5, lay["obs_dim"])
     assert torch.equal(a_p(x), a_s(x))
@@ -356,7 +357,8 @@ def test_short_run_both_stages(motions, tmp_path, capsys):
 SHARED = ["TrackingEnv", "MotionLibrary", "AdaptiveSampler", "load_clip", "resolve_motion_paths", "Normalizer",
           "HistoryEncoder", "mlp", "Actor", "Critic", "compute_gae", "checkpoint_meta", "save_checkpoint",
           "export_onnx", "load_model", "actuation_profile", "obs_layout", "seed_everything", "rng_state",
-          "set_rng_state", "ppo_loss"]
+          "set_rng_state", "ppo_loss", "FutureEncoder", "future_commands", "parse_hand_force_stages",
+          "hand_force_range"]
 
 
 def test_copied_code_is_yahmp_ppo_verbatim():
@@ -369,7 +371,7 @@ def test_copied_code_is_yahmp_ppo_verbatim():
             continue
         assert inspect.getsource(getattr(P, name)) == inspect.getsource(getattr(TS, name)), name
     for k in ["JOINT_NAMES", "TRACKED_BODIES", "EVAL_BODIES", "REWARD_WEIGHTS", "PHYSICS_DT", "DECIMATION",
-              "PRIVILEGED_DIM"]:
+              "PRIVILEGED_DIM", "FUTURE_SPACING"]:
         assert getattr(P, k) == getattr(TS, k), k
     assert np.array_equal(P.DEFAULT_JOINT_POS, TS.DEFAULT_JOINT_POS)
     p_fields = {f.name: f.default for f in dataclasses.fields(P.Args)}
