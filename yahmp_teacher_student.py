@@ -169,8 +169,8 @@ class Args:
     kl_coef_end: float = 0.07
     """student, --distill kl: lambda at the end of the anneal (linear in between; the authors' code: 0.0)"""
     kl_coef_iterations: Optional[int] = None
-    """student, --distill kl: length of the linear lambda anneal in student PPO iterations, then held (default: the
-    whole student run, as the paper; the authors' code: 10000)"""
+    """student, --distill kl: length of the linear lambda anneal in student PPO iterations, then held; unset = the
+    whole student run, as the paper (the authors' code: 10000)"""
     distill_loss: Literal["mse", "huber"] = "mse"
     """student, --distill action: action matching loss, mean over batch and joints of (mu_s - mu_t)^2 or the Huber
     loss (delta 1)"""
