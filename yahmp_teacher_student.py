@@ -68,7 +68,6 @@ class Args:
     4000:0.0,0.6 8000:0.0,1.0'): from PPO iteration S on (S counts PPO iterations, not env steps; the first stage
     is at 0) new events draw the fraction from U(LO, HI); default off: U(0.05, 0.25) throughout"""
 
-
     # ---- teacher-student (paper "Teacher-student"): the stages and what the teacher sees ----
     stage: Literal["teacher", "student", "both"] = "both"
     """teacher: PPO on privileged inputs -> <run-dir>/teacher/checkpoint.pt; student: PPO + lambda
@@ -294,20 +293,6 @@ def obs_layout(ref_vel: bool = True, history: int = 10, future: int = 0) -> dict
         lo += n
     return {"command_dim": command_dim, "block_dim": block_dim, "obs_dim": lo, "obs_layout": layout,
             "privileged_dim": PRIVILEGED_DIM, "critic_dim": lo + PRIVILEGED_DIM}
-
-
-def future_commands(env: "TrackingEnv", future: int, spacing: int, clip: Optional[torch.Tensor] = None,
-                    frame: Optional[torch.Tensor] = None) -> torch.Tensor:
-    """(n, K * command_dim): the motion commands (eq. 1) at frames f + s, f + 2s, ..., f + Ks of each (clip, f)
-    (default: every env's current clip and frame), clamped to the clip's last frame; nearest first. Noise-free;
-    a function of the motion library alone, so it can be evaluated after the rollout too. The one definition of
-    the future block: --future K (s = FUTURE_SPACING) and the teacher's --teacher-future of the teacher-student."""
-    clip = env.clip if clip is None else clip
-    frame = env.frame if frame is None else frame
-    offsets = spacing * torch.arange(1, future + 1, device=clip.device)  # (K,)
-    frames = torch.minimum(frame[:, None] + offsets, env.lib.clip_len[clip][:, None] - 1)  # (n, K)
-    ref = env.reference(clip[:, None].expand(-1, future).reshape(-1), frames.reshape(-1))
-    return env.motion_command(ref).view(clip.shape[0], future * env.command_dim)
 
 
 # ======================================================================================================
@@ -1434,22 +1419,6 @@ class HistoryEncoder(nn.Module):
     def forward(self, hist):  # (N, H*block) -> (N, 128)
         return self.net(hist.view(-1, self.history, self.block_dim).transpose(1, 2))
 
-class FutureEncoder(nn.Module):
-    """Small 1D temporal conv net over the K future command blocks (--future's and the teacher's motion encoder):
-    Conv1d(command->32, k4, s2), ELU, Conv1d(32->16, k2, s1), ELU, flatten, Linear->64, ELU for K >= 6; the
-    kernels and stride shrink so that any K >= 1 works (K = 12: lengths 12 -> 5 -> 4)."""
-    def __init__(self, command_dim: int, future: int):
-        super().__init__()
-        self.command_dim, self.future = command_dim, future
-        k1, s1 = min(4, future), (2 if future >= 6 else 1)
-        length1 = (future - k1) // s1 + 1
-        k2 = min(2, length1)
-        self.net = nn.Sequential(nn.Conv1d(command_dim, 32, k1, s1), nn.ELU(), nn.Conv1d(32, 16, k2, 1), nn.ELU(),
-                                 nn.Flatten(), nn.Linear(16 * (length1 - k2 + 1), 64), nn.ELU())
-
-    def forward(self, fut):  # (N, K*command) -> (N, 64)
-        return self.net(fut.view(-1, self.future, self.command_dim).transpose(1, 2))
-
 def mlp(inp: int, out: int) -> nn.Sequential:
     """(512, 512, 256, 128) ELU MLP, LayerNorm on the last hidden layer."""
     return nn.Sequential(nn.Linear(inp, 512), nn.ELU(), nn.Linear(512, 512), nn.ELU(), nn.Linear(512, 256), nn.ELU(),
@@ -1541,6 +1510,20 @@ def teacher_layout(ref_vel: bool = True, history: int = 10, future: int = 12) ->
     return {"command_dim": c, "block_dim": b, "teacher_obs_dim": lo, "teacher_obs_layout": layout}
 
 
+def future_commands(env: "TrackingEnv", future: int, spacing: int, clip: Optional[torch.Tensor] = None,
+                    frame: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """(n, K * command_dim): the motion commands (eq. 1) at frames f + s, f + 2s, ..., f + Ks of each (clip, f)
+    (default: every env's current clip and frame), clamped to the clip's last frame; nearest first. Noise-free;
+    a function of the motion library alone, so it can be evaluated after the rollout too. The one definition of
+    the future block: --future K (s = FUTURE_SPACING) and the teacher's --teacher-future of the teacher-student."""
+    clip = env.clip if clip is None else clip
+    frame = env.frame if frame is None else frame
+    offsets = spacing * torch.arange(1, future + 1, device=clip.device)  # (K,)
+    frames = torch.minimum(frame[:, None] + offsets, env.lib.clip_len[clip][:, None] - 1)  # (n, K)
+    ref = env.reference(clip[:, None].expand(-1, future).reshape(-1), frames.reshape(-1))
+    return env.motion_command(ref).view(clip.shape[0], future * env.command_dim)
+
+
 def teacher_input(obs: torch.Tensor, critic_obs: torch.Tensor, future: Optional[torch.Tensor], block_dim: int,
                   history: int, teacher_history: int) -> torch.Tensor:
     """[c_t, p_t, privileged, history, future] from the env's actor input [noisy b_t, history (H blocks), the
@@ -1549,6 +1532,23 @@ def teacher_input(obs: torch.Tensor, critic_obs: torch.Tensor, future: Optional[
     hist = obs[:, block_dim + (history - teacher_history) * block_dim:block_dim * (1 + history)]  # (N, tH * block)
     parts = [obs[:, :block_dim], critic_obs[:, -PRIVILEGED_DIM:], hist] + ([future] if future is not None else [])
     return torch.cat(parts, -1)
+
+
+class FutureEncoder(nn.Module):
+    """Small 1D temporal conv net over the K future command blocks (--future's and the teacher's motion encoder):
+    Conv1d(command->32, k4, s2), ELU, Conv1d(32->16, k2, s1), ELU, flatten, Linear->64, ELU for K >= 6; the
+    kernels and stride shrink so that any K >= 1 works (K = 12: lengths 12 -> 5 -> 4)."""
+    def __init__(self, command_dim: int, future: int):
+        super().__init__()
+        self.command_dim, self.future = command_dim, future
+        k1, s1 = min(4, future), (2 if future >= 6 else 1)
+        length1 = (future - k1) // s1 + 1
+        k2 = min(2, length1)
+        self.net = nn.Sequential(nn.Conv1d(command_dim, 32, k1, s1), nn.ELU(), nn.Conv1d(32, 16, k2, 1), nn.ELU(),
+                                 nn.Flatten(), nn.Linear(16 * (length1 - k2 + 1), 64), nn.ELU())
+
+    def forward(self, fut):  # (N, K*command) -> (N, 64)
+        return self.net(fut.view(-1, self.future, self.command_dim).transpose(1, 2))
 
 
 class TeacherActor(nn.Module):
