@@ -627,42 +627,42 @@ class AdaptiveSampler:
 # ======================================================================================================
 # REWARD TERMS (paper's reward table; every term is multiplied by its weight and the control dt 0.02)
 # ======================================================================================================
-def base_pos_tracking(pelvis_pos, ref_pelvis_pos, sigma=0.3):
+def base_pos_tracking(pelvis_pos, ref_pelvis_pos, sigma):
     """exp(-||p_b - p^_b||^2 / sigma^2), world frame."""
     return torch.exp(-((pelvis_pos - ref_pelvis_pos) ** 2).sum(-1) / sigma**2)
 
 
-def base_ori_tracking(pelvis_quat, ref_pelvis_quat, sigma=0.4):
+def base_ori_tracking(pelvis_quat, ref_pelvis_quat, sigma):
     """exp(-angle(R^_b^T R_b)^2 / sigma^2)."""
     return torch.exp(-quat_angle(quat_mul(quat_conj(ref_pelvis_quat), pelvis_quat)) ** 2 / sigma**2)
 
 
-def body_pos_tracking(body_pos, ref_body_pos, sigma=0.3):
+def body_pos_tracking(body_pos, ref_body_pos, sigma):
     """exp(-mean_k ||p_k - p^_k||^2 / sigma^2) over the 13 tracked bodies (reference moved to the robot)."""
     return torch.exp(-((body_pos - ref_body_pos) ** 2).sum(-1).mean(-1) / sigma**2)
 
 
-def body_ori_tracking(body_quat, ref_body_quat, sigma=0.4):
+def body_ori_tracking(body_quat, ref_body_quat, sigma):
     """exp(-mean_k angle(R^_k^T R_k)^2 / sigma^2)."""
     return torch.exp(-(quat_angle(quat_mul(quat_conj(ref_body_quat), body_quat)) ** 2).mean(-1) / sigma**2)
 
 
-def body_lin_vel_tracking(body_lin_vel, ref_body_lin_vel, sigma=1.0):
+def body_lin_vel_tracking(body_lin_vel, ref_body_lin_vel, sigma):
     """exp(-mean_k ||v_k - v^_k||^2 / sigma^2)."""
     return torch.exp(-((body_lin_vel - ref_body_lin_vel) ** 2).sum(-1).mean(-1) / sigma**2)
 
 
-def body_ang_vel_tracking(body_ang_vel, ref_body_ang_vel, sigma=3.14):
+def body_ang_vel_tracking(body_ang_vel, ref_body_ang_vel, sigma):
     """exp(-mean_k ||w_k - w^_k||^2 / sigma^2)."""
     return torch.exp(-((body_ang_vel - ref_body_ang_vel) ** 2).sum(-1).mean(-1) / sigma**2)
 
 
-def joint_pos_tracking(q, ref_q, sigma=0.3):
+def joint_pos_tracking(q, ref_q, sigma):
     """exp(-mean_j (q_j - q^_j)^2 / sigma^2)."""
     return torch.exp(-((q - ref_q) ** 2).mean(-1) / sigma**2)
 
 
-def joint_vel_tracking(qd, ref_qd, sigma=2.0):
+def joint_vel_tracking(qd, ref_qd, sigma):
     """exp(-mean_j (qd_j - qd^_j)^2 / sigma^2)."""
     return torch.exp(-((qd - ref_qd) ** 2).mean(-1) / sigma**2)
 
@@ -688,11 +688,23 @@ def joint_limits(q, soft_lo, soft_hi):
     return (torch.clamp(soft_lo - q, min=0.0) + torch.clamp(q - soft_hi, min=0.0)).sum(-1)
 
 
-REWARD_WEIGHTS = {"base_pos_tracking": 0.5, "base_ori_tracking": 0.5, "body_pos_tracking": 1.0,
-                  "body_ori_tracking": 1.0, "body_lin_vel_tracking": 1.0, "body_ang_vel_tracking": 1.0,
-                  "joint_pos_tracking": 1.0, "joint_vel_tracking": 0.5, "excess_foot_force": -5e-4,
-                  "foot_slip": -0.1, "action_rate": -0.1, "joint_limits": -10.0}
-TRACKING_TERMS = [k for k, w in REWARD_WEIGHTS.items() if w > 0]
+# name -> (term function, weight, sigma): the paper's reward table (tab:appendix_reward), read by reward_terms()
+# and by the logging (reward/<name>); sigma None for the penalties. Changing a reward is one line here.
+REWARDS = {
+    "base_pos_tracking": (base_pos_tracking, 0.5, 0.3),
+    "base_ori_tracking": (base_ori_tracking, 0.5, 0.4),
+    "body_pos_tracking": (body_pos_tracking, 1.0, 0.3),
+    "body_ori_tracking": (body_ori_tracking, 1.0, 0.4),
+    "body_lin_vel_tracking": (body_lin_vel_tracking, 1.0, 1.0),
+    "body_ang_vel_tracking": (body_ang_vel_tracking, 1.0, 3.14),
+    "joint_pos_tracking": (joint_pos_tracking, 1.0, 0.3),
+    "joint_vel_tracking": (joint_vel_tracking, 0.5, 2.0),
+    "excess_foot_force": (excess_foot_force, -5e-4, None),
+    "foot_slip": (foot_slip, -0.1, None),
+    "action_rate": (action_rate, -0.1, None),
+    "joint_limits": (joint_limits, -10.0, None),
+}
+TRACKING_TERMS = [k for k, (_, w, _) in REWARDS.items() if w > 0]
 
 # Warp overflow bits that mean dropped contacts / constraint rows (the world is reset and counted) vs the
 # solver's iteration limits (counted only: the step is still valid, merely less converged)
@@ -834,16 +846,13 @@ class TrackingEnv:
         self.arm_joints = torch.tensor([[JOINT_NAMES.index((n if n.startswith("waist") else f"{s}_{n}") + "_joint")
                                          for n in chain] for s in ("left", "right")], device=dev)  # (2, 10)
 
-        # ---- statistics accumulated on the device, read at logging time ----
-        self.stat_names = ["episodes", "episode_len", "fail_pelvis_height", "fail_gravity", "fail_ee_height",
-                           "timeout_clip_end", "timeout_max_len", "nan_reset", "overflow_worlds", "solver_iter_limit",
-                           "steps",
-                           "e_base_p", "e_base_R", "e_bodies_p", "e_bodies_R", "e_q", "e_qd", "max_nacon"]
-        self.stats = torch.zeros(len(self.stat_names), dtype=torch.float64, device=dev)
-        self.ep_terms = torch.zeros(N, len(REWARD_WEIGHTS), **f32)
-        self.stat_terms = torch.zeros(len(REWARD_WEIGHTS), dtype=torch.float64, device=dev)
+        # ---- statistics accumulated on the device, read at logging time (read_stats) ----
+        self.stats: dict[str, torch.Tensor] = {}  # name -> float64 sum since the last read; filled by step()
+        self._stats_sum = None  # (len(stats),) the same sums stacked in the dict's key order (one add per step)
+        self.max_contacts = torch.zeros((), dtype=torch.float64, device=dev)  # max over steps of contacts/world
+        self.ep_terms = torch.zeros(N, len(REWARDS), **f32)  # weighted reward terms of the running episodes
         self.timing = None  # dict name -> seconds, only in --benchmark mode
-        self._num_envs_t, self._zero_t = torch.tensor(float(N), device=dev), torch.zeros((), device=dev)
+        self._num_envs_t = torch.tensor(float(N), device=dev)
         # ranges (issue 3 / DR table) as device constants: no host-to-device copy inside the step
         self._range = {"reset_pos": torch.tensor([0.05, 0.05, 0.01], **f32),
                        "reset_rpy": torch.tensor([0.1, 0.1, 0.2], **f32),
@@ -1035,37 +1044,38 @@ class TrackingEnv:
         return ref, rs, self.reference_moved_to_robot(ref, rs["pelvis_pos"], rs["pelvis_quat"])
 
     def reward_terms(self, action: Optional[torch.Tensor] = None, ctx=None) -> dict[str, torch.Tensor]:
-        """Unweighted reward terms (N,) of the current state against the reference at the current frames."""
+        """Unweighted reward terms (N,) of the current state against the reference at the current frames: each
+        REWARDS entry's function on its inputs below, with the table's sigma (in the table's order)."""
         ref, rs, mv = self.tracking_context() if ctx is None else ctx
         action = self.last_action if action is None else action
         fz = self.foot_force[:, :, 2]
         foot_v = rs["body_lin_vel"][:, self.feet_idx, :2]
-        return {
-            "base_pos_tracking": base_pos_tracking(rs["pelvis_pos"], ref["pos"][:, 0]),
-            "base_ori_tracking": base_ori_tracking(rs["pelvis_quat"], ref["quat"][:, 0]),
-            "body_pos_tracking": body_pos_tracking(rs["body_pos"], mv["pos"]),
-            "body_ori_tracking": body_ori_tracking(rs["body_quat"], mv["quat"]),
-            "body_lin_vel_tracking": body_lin_vel_tracking(rs["body_lin_vel"], mv["lin_vel"]),
-            "body_ang_vel_tracking": body_ang_vel_tracking(rs["body_ang_vel"], mv["ang_vel"]),
-            "joint_pos_tracking": joint_pos_tracking(rs["q"], ref["q"]),
-            "joint_vel_tracking": joint_vel_tracking(rs["qd"], ref["qd"]),
-            "excess_foot_force": excess_foot_force(fz),
-            "foot_slip": foot_slip(fz, foot_v),
-            "action_rate": action_rate(action, self.last_action),
-            "joint_limits": joint_limits(rs["q"], self.soft_lo, self.soft_hi),
+        inputs = {
+            "base_pos_tracking": (rs["pelvis_pos"], ref["pos"][:, 0]),
+            "base_ori_tracking": (rs["pelvis_quat"], ref["quat"][:, 0]),
+            "body_pos_tracking": (rs["body_pos"], mv["pos"]),
+            "body_ori_tracking": (rs["body_quat"], mv["quat"]),
+            "body_lin_vel_tracking": (rs["body_lin_vel"], mv["lin_vel"]),
+            "body_ang_vel_tracking": (rs["body_ang_vel"], mv["ang_vel"]),
+            "joint_pos_tracking": (rs["q"], ref["q"]),
+            "joint_vel_tracking": (rs["qd"], ref["qd"]),
+            "excess_foot_force": (fz,),
+            "foot_slip": (fz, foot_v),
+            "action_rate": (action, self.last_action),
+            "joint_limits": (rs["q"], self.soft_lo, self.soft_hi),
         }
+        return {k: fn(*inputs[k]) if sigma is None else fn(*inputs[k], sigma) for k, (fn, _, sigma) in REWARDS.items()}
 
-    def tracking_errors(self, ctx=None) -> torch.Tensor:
-        """The six evaluation metrics per env (N, 6): e_base_p, e_base_R, e_bodies_p, e_bodies_R (9 eval bodies,
-        reference moved to the robot), e_q, e_qd (mean absolute joint errors)."""
+    def tracking_errors(self, ctx=None) -> dict[str, torch.Tensor]:
+        """The six evaluation metrics per env, name -> (N,): e_base_p, e_base_R (pelvis, world frame), e_bodies_p,
+        e_bodies_R (9 eval bodies, reference moved to the robot), e_q, e_qd (mean absolute joint errors)."""
         ref, rs, mv = self.tracking_context() if ctx is None else ctx
         e = self.eval_idx
-        return torch.stack([
-            (rs["pelvis_pos"] - ref["pos"][:, 0]).norm(dim=-1),
-            quat_angle(quat_mul(quat_conj(ref["quat"][:, 0]), rs["pelvis_quat"])),
-            (rs["body_pos"][:, e] - mv["pos"][:, e]).norm(dim=-1).mean(-1),
-            quat_angle(quat_mul(quat_conj(mv["quat"][:, e]), rs["body_quat"][:, e])).mean(-1),
-            (rs["q"] - ref["q"]).abs().mean(-1), (rs["qd"] - ref["qd"]).abs().mean(-1)], -1)
+        return {"e_base_p": (rs["pelvis_pos"] - ref["pos"][:, 0]).norm(dim=-1),
+                "e_base_R": quat_angle(quat_mul(quat_conj(ref["quat"][:, 0]), rs["pelvis_quat"])),
+                "e_bodies_p": (rs["body_pos"][:, e] - mv["pos"][:, e]).norm(dim=-1).mean(-1),
+                "e_bodies_R": quat_angle(quat_mul(quat_conj(mv["quat"][:, e]), rs["body_quat"][:, e])).mean(-1),
+                "e_q": (rs["q"] - ref["q"]).abs().mean(-1), "e_qd": (rs["qd"] - ref["qd"]).abs().mean(-1)}
 
     # ------------------------------------------------------------------ terminations
     def terminations(self, ctx=None) -> dict[str, torch.Tensor]:
@@ -1243,7 +1253,7 @@ class TrackingEnv:
         self.foot_force = self.foot_contact_forces()
         ctx = self.tracking_context()
         terms = self.reward_terms(action, ctx)
-        weighted = torch.stack([REWARD_WEIGHTS[k] * CONTROL_DT * v for k, v in terms.items()], -1)  # (N, 12)
+        weighted = torch.stack([REWARDS[k][1] * CONTROL_DT * v for k, v in terms.items()], -1)  # (N, 12)
         reward = weighted.sum(-1)
         self.ep_terms += weighted
         self.last_action.copy_(action)
@@ -1264,17 +1274,23 @@ class TrackingEnv:
         self.sampler.record_failures(self.clip, self.frame, failed)
         self.sampler.completions.index_add_(0, self.clip, (clip_end & ~terminated).float())
         errs = self.tracking_errors(ctx)
-        errs = torch.where(bad[:, None], torch.zeros_like(errs), errs)
+        err_sums = torch.where(bad[:, None], 0.0, torch.stack(list(errs.values()), -1)).sum(0)  # (6,) errs' order
         donef = done.float()
-        self.stats += torch.stack([
-            donef.sum(), (donef * self.episode_step).sum(), (fails["fail_pelvis_height"] & ~bad).float().sum(),
-            (fails["fail_gravity"] & ~bad).float().sum(), (fails["fail_ee_height"] & ~bad).float().sum(),
-            (clip_end & truncated).float().sum(),
-            (max_len & ~clip_end & truncated).float().sum(), nan.float().sum(), overflow.float().sum(),
-            ((self.overflow & SOLVER_LIMIT) != 0).float().sum(),
-            self._num_envs_t, *errs.sum(0), self._zero_t]).double()
-        self.stats[-1] = torch.maximum(self.stats[-1], self.nacon[0].double() / self.N)
-        self.stat_terms += (donef[:, None] * self.ep_terms).sum(0).double()
+        step_stats = {  # name -> 0-d tensor summed over this step's envs; the tag groups are read_stats' scalars
+            "episodes": donef.sum(), "episode_len": (donef * self.episode_step).sum(), "steps": self._num_envs_t,
+            "nan_resets": nan.float().sum(), "overflow_resets": overflow.float().sum(),
+            "solver_iter_limit": ((self.overflow & SOLVER_LIMIT) != 0).float().sum(),
+            **{f"termination/{k}": (v & ~bad).float().sum() for k, v in fails.items()},
+            "termination/timeout_clip_end": (clip_end & truncated).float().sum(),
+            "termination/timeout_max_len": (max_len & ~clip_end & truncated).float().sum(),
+            **{f"tracking/{k}": v for k, v in zip(errs, err_sums)},
+            **{f"reward/{k}": v for k, v in zip(terms, (donef[:, None] * self.ep_terms).sum(0))},  # ended episodes
+        }
+        if not self.stats:  # first step: one float64 accumulator; the dict holds a named view of each entry
+            self._stats_sum = torch.zeros(len(step_stats), dtype=torch.float64, device=self.device)
+            self.stats = dict(zip(step_stats, self._stats_sum.unbind()))
+        self._stats_sum += torch.stack(list(step_stats.values())).double()
+        self.max_contacts.copy_(torch.maximum(self.max_contacts, self.nacon[0].double() / self.N))
         self._tick("obs_reward_reset")
 
         # critic input of the pre-reset state (bootstrap of time-outs), then reset, then the new observation
@@ -1290,22 +1306,24 @@ class TrackingEnv:
         return obs, critic, reward, terminated, truncated, terminal_critic
 
     def read_stats(self) -> dict[str, float]:
-        """Host copy of the statistics since the last call (one sync; logging only), then cleared."""
-        s = dict(zip(self.stat_names, self.stats.tolist()))
-        t = self.stat_terms.tolist()
-        self.stats.zero_()
-        self.stat_terms.zero_()
+        """Tensorboard scalars of the statistics since the last call (one host sync; logging only), then cleared:
+        termination/* per episode, tracking/* per env step, reward/<term> weighted sum per episode."""
+        if not self.stats:
+            return {}
+        values = torch.cat([self._stats_sum, self.max_contacts[None]]).tolist()
+        s = dict(zip([*self.stats, "max_contacts"], values))
+        self._stats_sum.zero_()
+        self.max_contacts.zero_()
         n_ep, steps = max(s["episodes"], 1.0), max(s["steps"], 1.0)
         out = {"episode/length_s": s["episode_len"] / n_ep * CONTROL_DT, "episode/count": s["episodes"],
-               "env/nan_resets": s["nan_reset"], "env/overflow_resets": s["overflow_worlds"],
+               "env/nan_resets": s["nan_resets"], "env/overflow_resets": s["overflow_resets"],
                "env/solver_iter_limit_frac": s["solver_iter_limit"] / steps,
-               "env/contacts_per_world": s["max_nacon"]}
-        for k in ["fail_pelvis_height", "fail_gravity", "fail_ee_height", "timeout_clip_end", "timeout_max_len"]:
-            out[f"termination/{k}"] = s[k] / n_ep
-        for k in ["e_base_p", "e_base_R", "e_bodies_p", "e_bodies_R", "e_q", "e_qd"]:
-            out[f"tracking/{k}"] = s[k] / steps
-        for k, v in zip(REWARD_WEIGHTS, t):
-            out[f"reward/{k}"] = v / n_ep
+               "env/contacts_per_world": s["max_contacts"]}
+        for k, v in s.items():
+            if k.startswith(("termination/", "reward/")):
+                out[k] = v / n_ep
+            elif k.startswith("tracking/"):
+                out[k] = v / steps
         return out
 
 

@@ -234,7 +234,8 @@ def test_robot_on_reference_gets_maximal_tracking_reward(env):
     for k in ["excess_foot_force", "foot_slip", "action_rate", "joint_limits"]:
         torch.testing.assert_close(terms[k], torch.zeros(N_ENVS), atol=1e-6, rtol=0)
     errs = env.tracking_errors()
-    assert errs.abs().max() < 1e-4
+    assert list(errs) == ["e_base_p", "e_base_R", "e_bodies_p", "e_bodies_R", "e_q", "e_qd"]
+    assert max(float(v.abs().max()) for v in errs.values()) < 1e-4
     # a moving clip: positions exact, velocities of the FK match the finite differences closely
     on_reference(env, clip=1, frame=40)
     terms = env.reward_terms(torch.zeros(N_ENVS, 29))
@@ -272,9 +273,57 @@ def test_reward_terms_hand_computed(env):
     lo, hi = torch.tensor([-0.9, -0.9]), torch.tensor([0.9, 0.9])
     torch.testing.assert_close(Y.joint_limits(torch.tensor([[1.0, -1.2]]), lo, hi), torch.tensor([0.1 + 0.3]))
     q1, q2 = Y.quat_from_euler(torch.tensor(0.0), torch.tensor(0.0), torch.tensor(0.3)), torch.tensor([1.0, 0, 0, 0])
-    torch.testing.assert_close(Y.base_ori_tracking(q1[None], q2[None]), torch.tensor([math.exp(-0.09 / 0.16)]))
+    torch.testing.assert_close(Y.base_ori_tracking(q1[None], q2[None], 0.4), torch.tensor([math.exp(-0.09 / 0.16)]))
     # weights and the control dt: the maximal per-step reward is dt x sum of tracking weights
-    assert abs(sum(Y.REWARD_WEIGHTS[k] for k in Y.TRACKING_TERMS) - 6.5) < 1e-9
+    assert abs(sum(Y.REWARDS[k][1] for k in Y.TRACKING_TERMS) - 6.5) < 1e-9
+
+
+# the paper's reward table (tab:appendix_reward): term -> (weight, sigma)
+PAPER_REWARDS = {"base_pos_tracking": (0.5, 0.3), "base_ori_tracking": (0.5, 0.4), "body_pos_tracking": (1.0, 0.3),
+                 "body_ori_tracking": (1.0, 0.4), "body_lin_vel_tracking": (1.0, 1.0),
+                 "body_ang_vel_tracking": (1.0, 3.14), "joint_pos_tracking": (1.0, 0.3), "joint_vel_tracking": (0.5, 2.0),
+                 "excess_foot_force": (-5e-4, None), "foot_slip": (-0.1, None), "action_rate": (-0.1, None),
+                 "joint_limits": (-10.0, None)}
+
+
+def test_reward_table_is_the_papers_and_step_uses_it(env):
+    """REWARDS holds the paper's weights and sigmas, each term is the function of its name, and step()'s reward is
+    sum_k weight_k x dt x term_k of the terms it computed, bit for bit (in the table's order)."""
+    assert {k: (w, s) for k, (_, w, s) in Y.REWARDS.items()} == PAPER_REWARDS
+    assert all(fn.__name__ == k for k, (fn, _, _) in Y.REWARDS.items())
+    on_reference(env, clip=1, frame=30)
+    seen = []
+    original = env.reward_terms
+    env.reward_terms = lambda *a, **k: seen.append(original(*a, **k)) or seen[-1]
+    try:
+        _, _, reward, *_ = env.step(0.3 * torch.randn(N_ENVS, 29))
+    finally:
+        del env.reward_terms
+    (terms,) = seen
+    assert list(terms) == list(PAPER_REWARDS)
+    expect = torch.stack([PAPER_REWARDS[k][0] * 0.02 * v for k, v in terms.items()], -1).sum(-1)
+    assert torch.equal(reward, expect)
+    assert (terms["action_rate"] > 0).all()  # the action differs from the previous (zero) one
+
+
+def test_read_stats_names_every_tensorboard_tag(env):
+    """The statistics are accumulated by name; read_stats gives exactly these tags (the tensorboard curves) and the
+    per-step tracking errors of a robot on its reference are ~0."""
+    env.reset()
+    env.read_stats()
+    for _ in range(3):
+        env.step(torch.zeros(N_ENVS, 29))
+    s = env.read_stats()
+    tags = ["episode/length_s", "episode/count", "env/nan_resets", "env/overflow_resets", "env/solver_iter_limit_frac",
+            "env/contacts_per_world"]
+    tags += [f"termination/{k}" for k in ["fail_pelvis_height", "fail_gravity", "fail_ee_height", "timeout_clip_end",
+                                          "timeout_max_len"]]
+    tags += [f"tracking/{k}" for k in ["e_base_p", "e_base_R", "e_bodies_p", "e_bodies_R", "e_q", "e_qd"]]
+    tags += [f"reward/{k}" for k in PAPER_REWARDS]
+    assert sorted(s) == sorted(tags)
+    assert 10 < s["env/contacts_per_world"] < 40 and s["env/nan_resets"] == 0
+    assert all(0 <= s[f"tracking/{k}"] < 5 for k in ["e_base_p", "e_bodies_p", "e_q"])
+    assert env.read_stats()["episode/count"] == 0  # cleared by the read
 
 
 def test_terminations_trigger_at_thresholds(env):

@@ -364,13 +364,14 @@ def test_copied_code_is_yahmp_ppo_verbatim():
     (a change to yahmp_ppo.py must be copied here: regenerate the copy), and every yahmp_ppo.py flag exists here
     with the same default."""
     import inspect
-    for name in SHARED + [k for k in P.REWARD_WEIGHTS]:
+    for name in SHARED + [k for k in P.REWARDS]:
         if not hasattr(P, name):
             continue
         assert inspect.getsource(getattr(P, name)) == inspect.getsource(getattr(TS, name)), name
-    for k in ["JOINT_NAMES", "TRACKED_BODIES", "EVAL_BODIES", "REWARD_WEIGHTS", "PHYSICS_DT", "DECIMATION",
-              "PRIVILEGED_DIM"]:
+    for k in ["JOINT_NAMES", "TRACKED_BODIES", "EVAL_BODIES", "PHYSICS_DT", "DECIMATION", "PRIVILEGED_DIM"]:
         assert getattr(P, k) == getattr(TS, k), k
+    table = lambda mod: {k: (fn.__name__, w, s) for k, (fn, w, s) in mod.REWARDS.items()}  # noqa: E731
+    assert table(P) == table(TS)
     assert np.array_equal(P.DEFAULT_JOINT_POS, TS.DEFAULT_JOINT_POS)
     p_fields = {f.name: f.default for f in dataclasses.fields(P.Args)}
     t_fields = {f.name: f.default for f in dataclasses.fields(TS.Args)}
