@@ -32,6 +32,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal, Optional
 
 os.environ.setdefault("MUJOCO_GL", "egl" if os.path.exists("/dev/nvidia0") else "osmesa")  # offscreen video
 import mujoco  # noqa: E402
@@ -53,14 +54,14 @@ class Args:
     """test clips: a .npz, a directory (recursive), a .txt list or a glob (SPEC clip format, 50 Hz)"""
     names: str = ""
     """comma-separated display names, one per policy (default: file stems)"""
-    sim: str = ""
+    sim: Optional[Literal["warp", "mujoco"]] = None
     """simulator: `warp` (batched MuJoCo Warp, one world per clip) or `mujoco` (C MuJoCo, clips over processes); default warp on a GPU, else mujoco"""
     device: str = ""
     """Warp/torch device for --sim warp (`cuda` or `cpu`; default cuda if available)"""
     out: str = "runs/eval"
     """output folder: tables, summary.json, per-clip CSV, figures, videos"""
     wrist_ref: str = "recorded"
-    """`recorded` or `zero`: set the 6 wrist joints of the reference to 0 (command, residual base, start state and the reference bodies used by the metrics); issue 10. One value, or one per policy (comma-separated) to compare both in one table"""
+    """`recorded` or `zero`: set the 6 wrist joints of the reference to 0 (command, residual base, start state and the reference bodies used by the metrics; FORMATS.md "ONNX metadata": the released policy was trained so). One value, one per policy (comma-separated), or several for a single policy: one row each (e.g. `zero,recorded`)"""
     max_seconds: float = 0.0
     """cap each clip at this many seconds (0 = no cap)"""
     windows: float = 0.0
@@ -1187,13 +1188,20 @@ def _merge_repeated_flags(argv: list[str], flags=("--ckpt", "--onnx", "--video")
 def main(args: Args) -> dict:
     t_start = time.time()
     policies = [("ckpt", p) for p in args.ckpt] + [("onnx", p) for p in args.onnx]
+    wrist = [v.strip() for v in args.wrist_ref.split(",")]
+    if len(policies) == 1 and len(wrist) > 1:  # one policy under several --wrist-ref values: one row each
+        policies = policies * len(wrist)
     wrist_modes(args.wrist_ref, len(policies))
     if not policies:
         raise EvalError("give at least one --ckpt or --onnx")
+    if args.trace_joint not in JOINT_NAMES:
+        raise EvalError(f"--trace-joint {args.trace_joint!r} is not a joint of the G1 (FORMATS.md \"Model\")")
     for _, p in policies:
         if not Path(p).is_file():
             raise EvalError(f"{p}: no such file")
     names = [s.strip() for s in args.names.split(",")] if args.names else [Path(p).stem for _, p in policies]
+    if not args.names and len(set(policies)) == 1 < len(policies):
+        names = [f"{names[0]}-wrists-{w}" for w in wrist]
     if len(names) != len(policies) or len(set(names)) != len(names):
         raise EvalError(f"--names needs {len(policies)} distinct names, got {names}")
     sim = args.sim or ("warp" if torch.cuda.is_available() else "mujoco")

@@ -12,7 +12,7 @@ robot bodies in MuJoCo order) plus joint_names, body_names and source. This scri
 """
 
 # ======================================================================================================
-# CONVERT / INFO / SPLIT / VIEW / RENDER  (owned by the convert helper)
+# CONVERT / INFO / SPLIT / VIEW / RENDER
 # ======================================================================================================
 import glob as globlib
 import multiprocessing
@@ -867,7 +867,7 @@ def render(path, out: Path, fps=None, isaac=False, width=640, height=360, video_
 
 
 # ======================================================================================================
-# SYNTH: the built-in library (owned by the synth helper; entry point `synth_library(out_dir, ...)`)
+# SYNTH: the built-in library (entry point `synth_library(out_dir, ...)`)
 # ======================================================================================================
 # The built-in library is made from a plan per clip: pelvis height and roll/pitch/yaw, the two feet (ankle-roll
 # link origin and yaw, flat on the floor in stance), a target for the horizontal centre of mass and joint-space
@@ -1636,10 +1636,7 @@ def run_command(cmd) -> int:
     elif isinstance(cmd, Split):
         split(cmd.path, cmd.test_fraction, cmd.seed, cmd.out)
     elif isinstance(cmd, Synth):
-        synth = globals().get("synth_library")
-        if synth is None:
-            raise ClipError("synth", "not available: this yahmp_motions.py has no synth_library() yet")
-        synth(cmd.out)
+        synth_library(cmd.out)
     elif isinstance(cmd, View):
         view(cmd.clip, cmd.fps, cmd.isaac_order, cmd.speed, cmd.loop)
     elif isinstance(cmd, Render):
@@ -1650,6 +1647,10 @@ def run_command(cmd) -> int:
 
 def main(argv=None) -> int:
     commands = {"convert": Convert, "info": Info, "split": Split, "synth": Synth, "view": View, "render": Render}
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "" in argv:  # Path("") is the current folder: `convert "$UNSET"` would convert it without a word
+        print(f"error: argument {argv.index('') + 1} is an empty path (an unset shell variable?)", file=sys.stderr)
+        return 2
     cmd = tyro.extras.subcommand_cli_from_dict(commands, args=argv, description=__doc__)
     try:
         return run_command(cmd)

@@ -251,6 +251,27 @@ def test_main_end_to_end_and_refusals(model, tmp_path):
         E.main(E.Args(ckpt=[str(ck1)], motions=str(clips), sim="mujoco", out=str(out), num_procs=1))
 
 
+def test_one_policy_several_wrist_refs_and_parse_time_choices(model, tmp_path, capsys):
+    """--wrist-ref zero,recorded with one policy: one row per value (the README's Results command); the zeroed row
+    equals a run with --wrist-ref zero alone. --sim is a choice tyro checks while parsing (before any clip loads)."""
+    clips = tmp_path / "clips"; clips.mkdir()
+    save_clip(model, clips / "a.npz", make_clip(model, T=30, amp=0.3))
+    ck = save_ckpt(tmp_path / "zero.pt", nominal_meta(), zero_output=True)
+    common = dict(ckpt=[str(ck)], motions=str(clips), sim="mujoco", num_procs=1, no_plots=True)
+    s = E.main(E.Args(wrist_ref="zero,recorded", out=str(tmp_path / "both"), **common))
+    assert list(s["results"]) == ["zero-wrists-zero", "zero-wrists-recorded"]
+    z = E.main(E.Args(wrist_ref="zero", out=str(tmp_path / "zero"), **common))["results"]["zero"]
+    assert s["results"]["zero-wrists-zero"]["all"]["e_q"] == z["all"]["e_q"]
+    assert s["results"]["zero-wrists-recorded"]["all"]["e_q"] != z["all"]["e_q"]
+    with pytest.raises(E.EvalError, match="once per policy"):
+        E.main(E.Args(wrist_ref="zero,recorded,zero", ckpt=[str(ck), str(ck)], motions=str(clips), sim="mujoco"))
+    with pytest.raises(E.EvalError, match="trace-joint"):
+        E.main(E.Args(trace_joint="knee", out=str(tmp_path / "x"), **common))
+    with pytest.raises(SystemExit):
+        E.tyro.cli(E.Args, args=["--ckpt", str(ck), "--sim", "bullet"])
+    assert "bullet" in capsys.readouterr().err
+
+
 def test_windows_and_max_seconds(model, tmp_path):
     save_clip(model, tmp_path / "a.npz", make_clip(model, T=251))
     u = E.make_units([tmp_path / "a.npz"], 0, 2.0)

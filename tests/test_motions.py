@@ -402,14 +402,21 @@ def test_split_reproducible_and_disjoint(tmp_path, capsys):
 # ----------------------------------------------------------------------------------------------------------
 # synth entry point and render
 # ----------------------------------------------------------------------------------------------------------
-def test_synth_command_reports_when_missing(tmp_path, capsys, monkeypatch):
-    if hasattr(ym, "synth_library"):
-        called = []
-        monkeypatch.setattr(ym, "synth_library", lambda out, *a, **k: called.append(out))
-        assert ym.main(["synth", "--out", str(tmp_path)]) == 0 and called == [tmp_path]
-    else:
-        assert ym.main(["synth", "--out", str(tmp_path)]) == 2
-        assert "not available" in capsys.readouterr().err
+def test_synth_command_calls_synth_library(tmp_path, monkeypatch):
+    called = []
+    monkeypatch.setattr(ym, "synth_library", lambda out, *a, **k: called.append(out))
+    assert ym.main(["synth", "--out", str(tmp_path)]) == 0 and called == [tmp_path]
+
+
+@pytest.mark.parametrize("argv", [["convert", "", "--out", "x"], ["convert", "a.pkl", "--out", ""], ["info", ""],
+                                  ["split", ""]])
+def test_an_empty_path_is_an_error(argv, tmp_path, capsys, monkeypatch):
+    """`convert "$UNSET"` must not convert the current folder (Path("") is "."): a one-line error, nothing written."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "clip.npz").write_bytes(b"")
+    assert ym.main(argv) == 2
+    assert "empty path" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.npz"]
 
 
 def test_render_small_video(shared_dir, tmp_path):
