@@ -26,3 +26,33 @@ def repo_root() -> Path:
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "slow: long CPU runs, enabled with YAHMP_SLOW=1")
+
+
+def formats_sections() -> dict:
+    """FORMATS.md as {heading: [table, ...]}, a table being its rows (lists of cell strings, header first, the
+    |---| line dropped); every ## and ### heading starts a section. Tests compare these tables with the code."""
+    sections, name = {}, None
+    for line in (ROOT / "FORMATS.md").read_text().splitlines():
+        if line.startswith("#"):
+            name = line.lstrip("#").strip()
+            sections[name], table = [], None
+            continue
+        if name is None:
+            continue
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").replace("\\|", "\0").split("|")]
+            cells = [c.replace("\0", "|") for c in cells]
+            if set("".join(cells)) <= set("-: "):
+                continue
+            if table is None:
+                table = []
+                sections[name].append(table)
+            table.append(cells)
+        else:
+            table = None
+    return sections
+
+
+def backticked(cell: str) -> list:
+    """The `names` of a table cell (a cell may list several keys)."""
+    return cell.split("`")[1::2]

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+import test_formats
 import yahmp_ppo as Y
 
 N_ENVS = 4
@@ -526,8 +527,7 @@ def test_short_run_writes_events_and_checkpoint_that_resumes(clip_dir, tmp_path)
     assert (run / "clip_stats.csv").read_text().startswith("clip,frames,failure_ema")
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ck["format"] == "yahmp-1" and ck["iteration"] == 2 and ck["env_steps"] == 2 * 4 * 2
-    for k in ["config", "actor", "critic", "optimizer", "meta"]:
-        assert k in ck
+    assert set(ck) == test_formats.checkpoint_keys()  # FORMATS.md "Checkpoints"
     meta = ck["meta"]
     assert set(meta) >= {"joint_names", "tracked_bodies", "anchor_body", "physics_dt", "control_dt", "decimation",
                          "actuation", "kp", "kd", "action_scale", "effort_limit", "default_joint_pos", "residual",
@@ -556,6 +556,7 @@ def test_short_run_writes_events_and_checkpoint_that_resumes(clip_dir, tmp_path)
     import onnx
     props = {p.key: p.value for p in onnx.load(str(onnx_path)).metadata_props}
     assert props["observation_dim"] == "1727" and props["action_semantics"] == "residual_joint_position"
+    assert set(props) == test_formats.onnx_keys()  # FORMATS.md "ONNX metadata"
 
 
 def test_torchrun_two_ranks_gloo_identical_parameters(clip_dir, tmp_path):
