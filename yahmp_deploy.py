@@ -6,7 +6,7 @@ control loop against MuJoCo (sim-to-sim).
     python yahmp_deploy.py --onnx ../shared/policies/g1_yahmp.onnx --wrist-ref zero --motion clip.npz --sim --autostart
     python yahmp_deploy.py --sim-robot-node                                      # MuJoCo G1 as a ROS 2 node
 
-Control loop (issue 6), one tick every 20 ms on a monotonic clock:
+Control loop (paper Sec. "Real-Robot Evaluation"; README "4. Start"), one tick every 20 ms on a monotonic clock:
   wait (fresh /lowstate) -> damp_init (kp 0, kd small) -> approach (smoothstep from the measured pose to the first
   reference frame's joints) -> hold (until the start trigger) -> policy (50 Hz; paper eqs. 1-6) -> end (the policy
   tracks the last frame held still, or a blend to the default pose) -> damping -> exit.
@@ -14,7 +14,7 @@ Safety: damping at once (latched) on Ctrl-C, the e-stop button, /lowstate older 
 --max-tilt-deg, NaN/inf in observation or action, a joint target outside the joint limits by more than
 --limit-margin (targets inside the margin are clipped to the limits).
 
-The observation is built here, by `build_observation` (a pure numpy function; SPEC.md "Observations"), and a test
+The observation is built here, by `build_observation` (a pure numpy function; FORMATS.md "Observations"), and a test
 checks it against yahmp_ppo.py. rclpy and unitree_hg are imported only for the ROS modes, so --sim needs neither.
 """
 
@@ -44,20 +44,21 @@ ROOT = Path(__file__).resolve().parent
 class Args:
     # --- policy -------------------------------------------------------------------------------------------
     ckpt: Optional[str] = None
-    """SPEC checkpoint (.pt, format yahmp-1) to run with PyTorch on the CPU"""
+    """yahmp-1 checkpoint (.pt, FORMATS.md "Checkpoints") to run with PyTorch on the CPU"""
     onnx: Optional[str] = None
     """ONNX policy to run with ONNX Runtime instead: the authors' released g1_yahmp.onnx or our --export-onnx file
     (gains, default pose, action scale, joint names and observation layout are read from its metadata_props)"""
     wrist_ref: Literal["recorded", "zero"] = "recorded"
-    """wrist joints of the reference as recorded, or set to 0 (command, residual base and approach target; issue 10:
-    the released policy was trained with the wrist reference at 0)"""
+    """wrist joints of the reference as recorded, or set to 0 (command, residual base and approach target;
+    FORMATS.md "ONNX metadata": the released policy was trained with the wrist reference at 0)"""
     threads: int = 1
     """intra-op threads of the inference engine (torch.set_num_threads / ORT intra_op_num_threads)"""
     cpus: tuple[int, ...] = ()
     """CPU cores to pin this process to (os.sched_setaffinity); empty = leave as is"""
     # --- motions ------------------------------------------------------------------------------------------
     motion: tuple[str, ...] = ()
-    """motion clips (SPEC .npz), a directory, a .txt list file or a glob; several are played back to back"""
+    """motion clips (.npz, FORMATS.md "Motion clip"), a directory, a .txt list file or a glob; several are played
+    back to back"""
     loop: bool = False
     """play the motion list again and again (until Ctrl-C, the e-stop button or --duration)"""
     blend_s: float = 1.0
@@ -129,7 +130,7 @@ class Args:
 
 
 # ======================================================================================================
-# MODEL CONSTANTS (SPEC.md "Model")
+# MODEL CONSTANTS (FORMATS.md "Model")
 # ======================================================================================================
 JOINT_NAMES = [n + "_joint" for n in [
     "left_hip_pitch", "left_hip_roll", "left_hip_yaw", "left_knee", "left_ankle_pitch", "left_ankle_roll",
@@ -151,7 +152,7 @@ STATES = ["wait", "damp_init", "approach", "hold", "policy", "end", "damping"]
 
 
 # ======================================================================================================
-# ACTOR (SPEC.md "Actor network", copied verbatim)
+# ACTOR (FORMATS.md "Actor network", copied verbatim)
 # ======================================================================================================
 class Normalizer(nn.Module):
     """Running mean/std of the inputs (updated from rollouts); y = (x - mean) / (std + 1e-2)."""
@@ -261,7 +262,7 @@ def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
 
 
 # ======================================================================================================
-# OBSERVATION (paper eqs. 1-3; SPEC.md "Observations"): pure functions over numpy arrays
+# OBSERVATION (paper eqs. 1-3; FORMATS.md "Observations"): pure functions over numpy arrays
 # ======================================================================================================
 def quat_apply_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate v by q^-1 (world -> body) in float32: v + 2w (u x v) + 2 u x (u x v) with u = -q_xyz (the same
@@ -317,7 +318,7 @@ def build_observation(state: dict, ref_frame: dict, last_action: np.ndarray, his
 
 
 # ======================================================================================================
-# POLICY: SPEC checkpoint (PyTorch) or ONNX (ONNX Runtime), with the metadata the loop needs
+# POLICY: yahmp-1 checkpoint (PyTorch) or ONNX (ONNX Runtime), with the metadata the loop needs
 # ======================================================================================================
 class Policy:
     """Deterministic policy: __call__(obs (obs_dim,) float32) -> action (29,) float32; .meta holds kp, kd,
@@ -370,7 +371,7 @@ class Policy:
                 if k in md:
                     return [float(v) for v in md[k].replace("[", "").replace("]", "").split(",")]
             raise SystemExit(f"error: {path}: metadata lacks {keys[0]}")
-        if "yahmp_meta" in md:  # our --export-onnx may carry the SPEC meta as JSON
+        if "yahmp_meta" in md:  # an ONNX file may carry the checkpoint meta as JSON (FORMATS.md "Checkpoints")
             meta = json.loads(md["yahmp_meta"])
         else:
             layout = json.loads(md.get("observation_terms_layout", md.get("obs_layout", "{}")))
@@ -410,7 +411,7 @@ class Policy:
 
 
 # ======================================================================================================
-# MOTIONS: SPEC clip format, library paths, back-to-back playback with blends, end behaviour
+# MOTIONS: clips (FORMATS.md "Motion clip"), library paths, back-to-back playback with blends, end behaviour
 # ======================================================================================================
 def expand_library(paths) -> list[Path]:
     """A .npz file, a directory (recursive *.npz, sorted), a .txt list (one path per line relative to the list's
@@ -437,7 +438,8 @@ def expand_library(paths) -> list[Path]:
 
 
 def load_clip(path: Path, model: mujoco.MjModel) -> dict:
-    """One SPEC clip -> dict of the pelvis and joint arrays the command needs (checked against the model)."""
+    """One clip (FORMATS.md "Motion clip") -> dict of the pelvis and joint arrays the command needs (checked
+    against the model)."""
     try:
         d = np.load(path, allow_pickle=False)
         keys = ["fps", "joint_names", "body_names", "joint_pos", "joint_vel", "body_pos_w", "body_quat_w",
@@ -644,7 +646,7 @@ def parse_combo(s: str) -> frozenset:
 
 
 # ======================================================================================================
-# CONTROLLER: the state machine of issue 6 (pure logic: state dict in, command dict out)
+# CONTROLLER: the state machine of README "4. Start" (pure logic: state dict in, command dict out)
 # ======================================================================================================
 class Controller:
     """tick(state, now) -> command dict (29 joints: q, dq, kp, kd, tau; mode_pr, mode_machine) or None.

@@ -1,6 +1,6 @@
 """YAHMP evaluation: the paper's tracking-error table, torque table, box plots, joint trace and videos from
 checkpoints (or the released ONNX policy) alone, on CPU MuJoCo (`--sim mujoco`) or batched MuJoCo Warp
-(`--sim warp`). Paper Sec. "Simulation Evaluation"; issues 4 and 10.
+(`--sim warp`). Paper Sec. "Simulation Evaluation" (tab:ablation_results, tab:actuation_torque).
 
 Protocol: every test clip (or window of it) is played from its first frame to its end, the robot starts in the
 reference state of that frame, the policy is deterministic (action mean), no observation noise, no pushes,
@@ -51,7 +51,7 @@ class Args:
     onnx: list[str] = field(default_factory=list)
     """ONNX policies with YAHMP metadata (e.g. ../shared/policies/g1_yahmp.onnx), evaluated with the same protocol"""
     motions: str = "assets/motions"
-    """test clips: a .npz, a directory (recursive), a .txt list or a glob (SPEC clip format, 50 Hz)"""
+    """test clips: a .npz, a directory (recursive), a .txt list or a glob (FORMATS.md "Motion clip", 50 Hz)"""
     names: str = ""
     """comma-separated display names, one per policy (default: file stems)"""
     sim: Optional[Literal["warp", "mujoco"]] = None
@@ -97,7 +97,7 @@ class Args:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Robot constants (SPEC "Model")
+# Robot constants (FORMATS.md "Model")
 # ----------------------------------------------------------------------------------------------------------
 JOINT_NAMES = [n + "_joint" for n in (
     "left_hip_pitch", "left_hip_roll", "left_hip_yaw", "left_knee", "left_ankle_pitch", "left_ankle_roll",
@@ -122,7 +122,7 @@ WRIST_JOINTS = [i for i, n in enumerate(JOINT_NAMES) if "wrist" in n]  # 19, 20,
 LOWER = list(range(0, 12))  # legs
 UPPER = list(range(12, 29))  # waist and arms
 PHYSICS_DT, CONTROL_DT, DECIMATION = 0.005, 0.02, 4
-# mechanics profile (SPEC; issue 2 motor table): armature I and effort limit per motor, kp = I w0^2, kd = 2 zeta I w0
+# mechanics profile (eqs. 7-8, FORMATS.md "Motor classes"): armature I, effort limit per motor, kp = I w0^2, kd = 2 zeta I w0
 MOTORS = {"7520-14": (0.0101775, 88.0), "7520-22": (0.0251019, 139.0), "2x5020": (0.0072194, 50.0),
           "5020": (0.0036097, 25.0), "4010": (0.00425, 5.0)}
 _MOTOR_OF = {"hip_pitch": "7520-14", "hip_yaw": "7520-14", "waist_yaw": "7520-14", "hip_roll": "7520-22",
@@ -184,7 +184,7 @@ def quat_angle(a, b):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Model and motion clips (SPEC "Motion clip format")
+# Model and motion clips (FORMATS.md "Motion clip")
 # ----------------------------------------------------------------------------------------------------------
 class EvalError(Exception):
     """A user-facing error: printed as `error: <message>` without a traceback."""
@@ -196,7 +196,7 @@ def load_model(path: str = "assets/scene.xml") -> mujoco.MjModel:
     m = mujoco.MjModel.from_xml_path(str(p))
     names = [m.joint(i + 1).name for i in range(29)]
     if m.nq != 36 or m.nu != 29 or names != JOINT_NAMES:
-        raise EvalError(f"{p}: not the 29-DoF G1 of the SPEC (nq {m.nq}, nu {m.nu})")
+        raise EvalError(f"{p}: not the 29-DoF G1 of FORMATS.md 'Model' (nq {m.nq}, nu {m.nu})")
     if abs(m.opt.timestep - PHYSICS_DT) > 1e-12:
         raise EvalError(f"{p}: timestep {m.opt.timestep} != {PHYSICS_DT}")
     return m
@@ -236,7 +236,7 @@ def resolve_library(path: str) -> list[Path]:
 
 
 def load_clip(path, body_names: list[str]) -> dict:
-    """Read and check one SPEC clip (joint/body names, fps 50, finite values)."""
+    """Read and check one clip (FORMATS.md "Motion clip": joint/body names, fps 50, finite values)."""
     try:
         z = np.load(path, allow_pickle=False)
     except Exception as e:  # noqa: BLE001
@@ -292,7 +292,7 @@ def reference_state(clip: dict, f: int):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Observations (paper eqs. 1-3; SPEC "Observations")
+# Observations (paper eqs. 1-3; FORMATS.md "Observations")
 # ----------------------------------------------------------------------------------------------------------
 def motion_command(clip: dict, ref_vel: bool = True) -> np.ndarray:
     """c_t for every frame (T, 64 | 35): [q_ref, qd_ref, v_ref_xy (ref pelvis frame), w_ref_z, h_ref, roll, pitch]."""
@@ -340,7 +340,7 @@ class History:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Policies: SPEC Actor (verbatim) from checkpoints, and ONNX
+# Policies: the Actor (FORMATS.md "Actor network", verbatim) from checkpoints, and ONNX
 # ----------------------------------------------------------------------------------------------------------
 class Normalizer(nn.Module):
     """Running mean/std of the inputs (updated from rollouts); y = (x - mean) / (std + 1e-2)."""
@@ -411,7 +411,7 @@ def check_meta(meta: dict, source: str) -> None:
 
 
 class TorchPolicy:
-    """Checkpoint (SPEC "Checkpoint"): Actor(meta.block_dim, meta.history), deterministic mean."""
+    """Checkpoint (FORMATS.md "Checkpoints"): Actor(meta.block_dim, meta.history), deterministic mean."""
 
     def __init__(self, path: str):
         try:
@@ -439,7 +439,8 @@ class TorchPolicy:
 
 
 def onnx_meta(path: str) -> dict:
-    """The released policy's metadata_props as a SPEC-style meta dict (effort limits from the motor table)."""
+    """The released policy's metadata_props (FORMATS.md "ONNX metadata") as a checkpoint meta dict (effort limits
+    from the motor table)."""
     import onnx
     md = {p.key: p.value for p in onnx.load(path, load_external_data=False).metadata_props}
     floats = lambda k: [float(x) for x in md[k].strip(",").split(",")]  # noqa: E731
@@ -586,7 +587,7 @@ def _copy_with_gains(m: mujoco.MjModel, meta: dict) -> mujoco.MjModel:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Metrics (paper Sec. "Simulation Evaluation"; issue 4)
+# Metrics (paper Sec. "Simulation Evaluation", tab:ablation_results)
 # ----------------------------------------------------------------------------------------------------------
 ERROR_METRICS = ["e_base_p", "e_base_R", "e_bodies_p", "e_bodies_R", "e_q", "e_qd"]
 TORQUE_METRICS = [f"tau_{s}_{g}" for g in ("all", "upper", "lower") for s in ("mean", "max")]

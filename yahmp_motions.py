@@ -418,7 +418,7 @@ def angular_velocity_w(q: np.ndarray, dt: float) -> np.ndarray:
 
 
 def build_clip(raw: dict, fps_out: float = FPS) -> dict:
-    """Raw clip -> YAHMP clip (SPEC "Motion clip format"): resampled to 50 Hz, FK on every frame, velocities by
+    """Raw clip -> YAHMP clip (FORMATS.md "Motion clip"): resampled to 50 Hz, FK on every frame, velocities by
     finite differences on the resampled frames."""
     root_pos, root_quat, joint_pos = resample(raw, fps_out)
     body_pos, body_quat = forward_kinematics(root_pos, root_quat, joint_pos)
@@ -893,7 +893,7 @@ for _n, _v in [("left_hip_pitch", -0.312), ("right_hip_pitch", -0.312), ("left_k
                ("left_ankle_pitch", -0.363), ("right_ankle_pitch", -0.363), ("left_shoulder_pitch", 0.2),
                ("right_shoulder_pitch", 0.2), ("left_shoulder_roll", 0.2), ("right_shoulder_roll", -0.2),
                ("left_elbow", 0.6), ("right_elbow", 0.6)]:
-    _SYNTH_Q_NOM[_SJ[_n]] = _v  # SPEC.md default pose q_nom
+    _SYNTH_Q_NOM[_SJ[_n]] = _v  # default pose q_nom (FORMATS.md "Joint order")
 del _n, _v
 _SOLE_Z = 0.035      # ankle_roll_link origin above the sole (foot capsules at z = -0.025, radius 0.01)
 _FOOT_CENTER = 0.039  # sole centre ahead of the ankle_roll_link origin (capsules span x -0.064 .. 0.142)
@@ -1439,7 +1439,7 @@ def _write_npz(path: Path, arrays: dict):
 
 
 def _write_clip(path: Path, rig: _Rig, qpos: np.ndarray, source: str):
-    """One clip in the SPEC.md format from floating-base qpos (T, 36) at 50 Hz (FK on the G1 model)."""
+    """One clip (FORMATS.md "Motion clip") from floating-base qpos (T, 36) at 50 Hz (FK on the G1 model)."""
     m = rig.model
     pos, quat, _ = rig.fk(qpos)
     quat = quat * np.where(quat[..., :1] < 0, -1.0, 1.0)

@@ -5,13 +5,13 @@ Reimplements the nominal training pipeline of the YAHMP paper and every design a
     python yahmp_ppo.py                                   # nominal policy on the built-in motions (GPU)
     python yahmp_ppo.py --no-residual --history 20        # the "No residual" + "History-20" variant
     python yahmp_ppo.py --num-envs 8 --iterations 5 --device cpu --motions DIR   # a CPU smoke run (minutes)
-    python yahmp_ppo.py --benchmark                       # speed table (issue 7)
+    python yahmp_ppo.py --benchmark                       # speed table (README "Performance")
     python yahmp_ppo.py --resume runs/X/checkpoint.pt     # continue a run exactly
     python yahmp_ppo.py --export-onnx runs/X/checkpoint.pt  # ONNX actor for deployment
 
 Sections follow the paper: observations (eqs. 1-3), actions (4-6), actuation profile (7-8), rewards (reward
 table), terminations, reset and adaptive sampling, domain randomization (DR table), PPO (PPO table), logging.
-Conventions (model, clip format, observation layout, checkpoint) are those of the project's SPEC.md.
+Conventions (model, clip format, observation layout, checkpoint, ONNX metadata) are written down in FORMATS.md.
 """
 
 import csv
@@ -55,7 +55,7 @@ class Args:
 
     # ---- run settings ----
     motions: str = "assets/motions"
-    """motion library: a .npz clip, a directory (recursive), a .txt list file or a glob (SPEC clip format)"""
+    """motion library: a .npz clip, a directory (recursive), a .txt list file or a glob (FORMATS.md "Motion clip")"""
     num_envs: int = 8192
     """number of parallel simulated robots (in total: split evenly over torchrun ranks)"""
     iterations: int = 20000
@@ -122,7 +122,7 @@ class Args:
 
 
 # ======================================================================================================
-# ROBOT CONSTANTS (SPEC "Model"; paper's table "PD gains and action scales")
+# ROBOT CONSTANTS (FORMATS.md "Model"; paper's table "PD gains and action scales", tab:appendix_actuation)
 # ======================================================================================================
 JOINT_NAMES = [n + "_joint" for n in [
     "left_hip_pitch", "left_hip_roll", "left_hip_yaw", "left_knee", "left_ankle_pitch", "left_ankle_roll",
@@ -148,7 +148,7 @@ DEFAULT_JOINT_POS = np.array([
     (0.2 if n.startswith("left") else -0.2) if "shoulder_roll" in n else
     next((v for k, v in _DEFAULT.items() if k in n), 0.0) for n in JOINT_NAMES], dtype=np.float32)
 
-# motor -> (reflected armature I [kg m^2], effort limit tau_max [N m]); joint groups per SPEC
+# motor -> (reflected armature I [kg m^2], effort limit tau_max [N m]); joint groups: FORMATS.md "Motor classes"
 MOTORS = {"7520-14": (0.0101775, 88.0), "7520-22": (0.0251019, 139.0), "2x5020": (0.0072194, 50.0),
           "5020": (0.0036097, 25.0), "4010": (0.00425, 5.0)}
 
@@ -211,7 +211,7 @@ def load_model(profile: str) -> mujoco.MjModel:
 
 
 # ======================================================================================================
-# OBSERVATION LAYOUT (paper eqs. 1-3; SPEC "Observations": the released policy's layout)
+# OBSERVATION LAYOUT (paper eqs. 1-3; FORMATS.md "Observations": the released policy's layout)
 # ======================================================================================================
 def obs_layout(ref_vel: bool = True, history: int = 10) -> dict:
     """Actor input layout [c_t, p_t, history]; returns dims and {name: [lo, hi]} (the checkpoint's obs_layout)."""
@@ -296,7 +296,7 @@ def rot6d(R):
 
 
 # ======================================================================================================
-# MOTION LIBRARY (SPEC "Motion clip format"): all clips in flat device tensors
+# MOTION LIBRARY (FORMATS.md "Motion clip"): all clips in flat device tensors
 # ======================================================================================================
 def resolve_motion_paths(spec: str) -> list[Path]:
     """A .npz file, a directory (recursive *.npz, sorted), a .txt list file (relative to its folder, '#'
@@ -355,9 +355,9 @@ class MotionLibrary:
     """All clips concatenated: frame g of clip c is row clip_start[c] + g of the flat tensors. Keeps only what
     the environment reads: joints and the pelvis + 13 tracked bodies (index 0 = pelvis, 1..13 = TRACKED_BODIES).
 
-    Storage per frame (issue 7 "Memory": 12,000 clips x 10 s x 50 Hz = 6 M frames in < 4 GB):
+    Storage per frame (README "Performance": 12,000 clips x 10 s x 50 Hz = 6 M frames in < 4 GB):
       command  (F, 71) float32  284 B  the fp32 clip values, bit for bit: joint_pos 29 | joint_vel 29 | pelvis
-                                       pos 3 | quat 4 | lin vel 3 | ang vel 3 (the actor's command c_t, eq. 1,
+                                       pos 3 | quat 4 | lin vel 3 | ang vel 3 (the actor's command c_t, eq. 2,
                                        and the pelvis terms of rewards/terminations read exactly these)
       body_i16 (F, 13, 6) int16 156 B  tracked bodies (rewards, terminations, metrics only): position offset
                                        from the ref pelvis in WORLD axes, fixed point 2^-14 m (|offset| < 2 m,
@@ -504,7 +504,8 @@ class MotionLibrary:
 
 
 # ======================================================================================================
-# ADAPTIVE SAMPLING OF CLIPS AND PHASES (issue 3): failure EMAs, O(log N) sampling by cumulative sums
+# ADAPTIVE SAMPLING OF CLIPS AND PHASES: failure EMAs, O(log N) sampling by cumulative sums
+# (paper Sec. "Reward, Reset, and Motion References")
 # ======================================================================================================
 class AdaptiveSampler:
     """Failures (not time-outs) kept as an EMA per clip and per phase bin (one bin per control step of each
@@ -711,7 +712,7 @@ TRACKING_TERMS = [k for k, (_, w, _) in REWARDS.items() if w > 0]
 BUFFER_OVERFLOW = 0b110111111  # NEFC, NJMAX_NNZ, BROADPHASE, NARROWPHASE, CCD, HFIELD, NVMAX, EPA_HORIZON
 SOLVER_LIMIT = 0b11 << 9  # ITERATIONS, LS_ITERATIONS
 
-# terminations (issue 3): thresholds
+# terminations (paper Sec. "Reward, Reset, and Motion References"): thresholds
 PELVIS_HEIGHT_ERR, GRAVITY_Z_ERR, EE_HEIGHT_ERR = 0.25, 0.8, 0.25
 
 
@@ -853,7 +854,7 @@ class TrackingEnv:
         self.ep_terms = torch.zeros(N, len(REWARDS), **f32)  # weighted reward terms of the running episodes
         self.timing = None  # dict name -> seconds, only in --benchmark mode
         self._num_envs_t = torch.tensor(float(N), device=dev)
-        # ranges (issue 3 / DR table) as device constants: no host-to-device copy inside the step
+        # reset and push ranges (DR table, tab:appendix_dr) as device constants: no host-to-device copy inside the step
         self._range = {"reset_pos": torch.tensor([0.05, 0.05, 0.01], **f32),
                        "reset_rpy": torch.tensor([0.1, 0.1, 0.2], **f32),
                        "push": torch.tensor([0.5, 0.5, 0.2, 0.52, 0.52, 0.78], **f32)}
@@ -1328,7 +1329,7 @@ class TrackingEnv:
 
 
 # ======================================================================================================
-# NETWORKS (SPEC "Actor network": Normalizer, HistoryEncoder, mlp, Actor copied verbatim)
+# NETWORKS (FORMATS.md "Actor network": Normalizer, HistoryEncoder, mlp, Actor copied verbatim)
 # ======================================================================================================
 class Normalizer(nn.Module):
     """Running mean/std of the inputs (updated from rollouts); y = (x - mean) / (std + 1e-2)."""
@@ -1510,7 +1511,7 @@ def compute_gae(rewards, values, dones, last_value, gamma, lam):
 
 
 # ======================================================================================================
-# CHECKPOINTS AND ONNX EXPORT (SPEC "Checkpoint")
+# CHECKPOINTS AND ONNX EXPORT (FORMATS.md "Checkpoints", "ONNX metadata")
 # ======================================================================================================
 def checkpoint_meta(args: Args) -> dict:
     prof, lay = actuation_profile(args.actuation), obs_layout(args.ref_vel, args.history)

@@ -1,4 +1,4 @@
-"""The G1 model and scene against the paper's table "PD gains and action scales" (issue 2, section 1)."""
+"""The G1 model and scene against the paper's table "PD gains and action scales" (tab:appendix_actuation; FORMATS.md "Model")."""
 import math
 
 import mujoco

@@ -1,6 +1,6 @@
 """The built-in motion library (assets/motions, made by `yahmp_motions.py synth`) is kinematically sound.
 
-Checked on EVERY clip: the SPEC.md format, 50 Hz, the library's size and coverage, feet never more than 1 cm
+Checked on EVERY clip: the format of FORMATS.md "Motion clip", 50 Hz, the library's size and coverage, feet never more than 1 cm
 into the floor, no stance-foot sliding, joint limits, joint speed and acceleration, and balance: the cart-table
 ZMP of the whole-body centre of mass inside the support polygon in every frame, and the centre of mass itself
 over the support polygon in quasi-static frames. Also: `synth_library` gives the same bytes twice.

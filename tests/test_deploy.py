@@ -1,6 +1,6 @@
 """Tests of yahmp_deploy.py that need no ROS: CRC and LowCmd layout, wireless remote, observation (layout, history,
 parity with yahmp_ppo.py), clip concatenation, the safety paths of the state machine, in-process --sim runs of a
-random-weight SPEC checkpoint and of the released ONNX policy."""
+random-weight yahmp-1 checkpoint and of the released ONNX policy."""
 import importlib
 import math
 import struct
@@ -19,7 +19,7 @@ SCENE = str(D.ROOT / "assets" / "scene.xml")
 # helpers shared with test_deploy_ros.py
 # ------------------------------------------------------------------------------------------------------
 def convert_minimal(src, dst, max_s=None):
-    """Throwaway converter: minimal npz (fps, root_pos, root_quat wxyz, dof_pos) -> SPEC clip at 50 Hz (linear /
+    """Throwaway converter: minimal npz (fps, root_pos, root_quat wxyz, dof_pos) -> a clip at 50 Hz (linear /
     slerp resampling, forward kinematics for the 30 bodies, np.gradient velocities, world angular velocity)."""
     model = mujoco.MjModel.from_xml_path(SCENE)
     data = mujoco.MjData(model)
@@ -61,7 +61,7 @@ def model_gains():
 
 
 def make_checkpoint(path, seed=0, history=10, ref_vel=True):
-    """A SPEC yahmp-1 checkpoint with a random-weight Actor (SPEC class) and the SPEC meta (mechanics profile)."""
+    """A yahmp-1 checkpoint with a random-weight Actor and its meta (mechanics profile; FORMATS.md "Checkpoints")."""
     torch.manual_seed(seed)
     command = 64 if ref_vel else 35
     block = command + 93
@@ -83,7 +83,7 @@ def make_checkpoint(path, seed=0, history=10, ref_vel=True):
 
 
 def synthetic_clip(path, n=60, seed=0, yaw=0.0, x=0.0):
-    """A small SPEC clip built by forward kinematics from a smooth joint motion around the default pose."""
+    """A small clip (FORMATS.md "Motion clip") built by forward kinematics from a smooth joint motion around the default pose."""
     model = mujoco.MjModel.from_xml_path(SCENE)
     data = mujoco.MjData(model)
     rng = np.random.default_rng(seed)
@@ -117,7 +117,7 @@ def _keep_torch_threads():
 
 @pytest.fixture(scope="session")
 def handsup_clip(shared_dir, tmp_path_factory):
-    """g1moves_B_HandsUp (minimal format, 60 Hz) converted to the SPEC format."""
+    """g1moves_B_HandsUp (minimal format, 60 Hz) converted to the clip format (FORMATS.md "Motion clip")."""
     out = tmp_path_factory.mktemp("clips") / "g1moves_B_HandsUp.npz"
     return convert_minimal(shared_dir / "motions" / "g1moves_B_HandsUp.npz", out)
 
@@ -550,7 +550,7 @@ def test_viewer_needs_sim_and_a_display(random_ckpt, handsup_clip, monkeypatch):
 
 @pytest.mark.parametrize("sim_pd", ["explicit", "implicit"])
 def test_sim_run_checkpoint(tmp_path, random_ckpt, handsup_clip, sim_pd):
-    """In-process --sim run of a SPEC checkpoint (random weights): states, 50 policy steps, gains, smooth approach,
+    """In-process --sim run of a yahmp-1 checkpoint (random weights): states, 50 policy steps, gains, smooth approach,
     damping at the end; no ROS import."""
     log = tmp_path / "log.npz"
     args = D.Args(ckpt=str(random_ckpt), motion=(str(handsup_clip),), sim=True, autostart=True, realtime=False,

@@ -19,7 +19,7 @@ def model():
 
 
 def make_clip(m, T=60, amp=0.2, seed=0):
-    """A synthetic SPEC clip: q_nom + small sinusoids, pelvis height so that the feet touch the floor; bodies by FK,
+    """A synthetic clip (FORMATS.md "Motion clip"): q_nom + small sinusoids, pelvis height so that the feet touch the floor; bodies by FK,
     velocities by finite differences (world-frame angular velocity from consecutive quaternions)."""
     rng = np.random.default_rng(seed)
     d = mujoco.MjData(m)
@@ -288,7 +288,7 @@ def test_onnx_metadata_matches_nominal_config(shared_dir, model):
     kp, kd, alpha, tau = E.mechanics_gains()
     assert meta["joint_names"] == E.JOINT_NAMES and meta["tracked_bodies"] == E.TRACKED_BODIES
     assert meta["anchor_body"] == "pelvis" and meta["residual"] and meta["ref_vel"] and meta["history"] == 10
-    np.testing.assert_allclose(meta["kp"], kp, rtol=1e-5)  # SPEC armature is rounded to 6 digits (0.0101775 vs 0.01017752)
+    np.testing.assert_allclose(meta["kp"], kp, rtol=1e-5)  # the motor table's armature is rounded to 6 digits (0.0101775 vs 0.01017752)
     np.testing.assert_allclose(meta["kd"], kd, rtol=1e-5)
     np.testing.assert_allclose(meta["action_scale"], alpha, rtol=1e-5)
     np.testing.assert_allclose(meta["default_joint_pos"], E.DEFAULT_JOINT_POS, atol=1e-6)
@@ -300,9 +300,9 @@ def test_onnx_metadata_matches_nominal_config(shared_dir, model):
     assert meta["physics_dt"] == 0.005 and meta["control_dt"] == 0.02
 
 
-def test_onnx_graph_equals_spec_actor(shared_dir):
-    """The ONNX graph unflattens history as Reshape [1, 10, -1] + Transpose: time-major blocks, as the SPEC Actor's
-    view(-1, H, block).transpose(1, 2); loading its weights into the SPEC Actor reproduces its actions."""
+def test_onnx_graph_equals_our_actor(shared_dir):
+    """The ONNX graph unflattens history as Reshape [1, 10, -1] + Transpose: time-major blocks, as the Actor's
+    view(-1, H, block).transpose(1, 2); loading its weights into the Actor (FORMATS.md "Actor network") reproduces its actions."""
     onnx = pytest.importorskip("onnx")
     from onnx import numpy_helper
     path = shared_dir / "policies" / "g1_yahmp.onnx"

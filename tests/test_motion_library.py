@@ -1,4 +1,4 @@
-"""yahmp_ppo.MotionLibrary (issue 7 "Memory"): compact storage of the tracked bodies, exact fp32 command, per-clip
+"""yahmp_ppo.MotionLibrary (README "Performance", motion library memory): compact storage of the tracked bodies, exact fp32 command, per-clip
 offsets of a library of a few hundred clips, the bytes-per-frame budget. CPU, seconds."""
 import math
 import time
@@ -26,7 +26,7 @@ def random_quats(rng, shape) -> np.ndarray:
 
 
 def write_random_clip(path: Path, body_names: list[str], T: int, seed: int) -> dict:
-    """A SPEC clip with arbitrary (not kinematically consistent) content covering the stored ranges: bodies up
+    """A clip (FORMATS.md "Motion clip") with arbitrary (not kinematically consistent) content covering the stored ranges: bodies up
     to 1.9 m from the pelvis, any orientation (both quaternion signs, every dropped component), velocities from
     1e-3 to 40 in magnitude."""
     rng = np.random.default_rng(seed)

@@ -15,10 +15,10 @@ N_ENVS = 4
 
 
 # ------------------------------------------------------------------------------------------------------
-# clips written by the test itself (SPEC format, FK of the model), so the tests need no library on disk
+# clips written by the test itself (FORMATS.md "Motion clip", FK of the model), so the tests need no library on disk
 # ------------------------------------------------------------------------------------------------------
 def write_clip(path: Path, qpos: np.ndarray, fps: float = 50.0):
-    """SPEC clip from a (T, 36) qpos trajectory at 50 Hz: FK + finite-difference velocities."""
+    """A clip (FORMATS.md "Motion clip") from a (T, 36) qpos trajectory at 50 Hz: FK + finite-difference velocities."""
     m = mujoco.MjModel.from_xml_path(str(Y.SCENE_XML))
     d = mujoco.MjData(m)
     T = qpos.shape[0]
@@ -111,7 +111,7 @@ def test_obs_layout_all_flags(ref_vel, history):
     assert Y.Critic(b, history)(torch.zeros(2, lay["critic_dim"])).shape == (2,)
 
 
-def test_nominal_layout_matches_spec_and_released_policy(shared_dir):
+def test_nominal_layout_matches_formats_and_released_policy(shared_dir):
     lay = Y.obs_layout(True, 10)["obs_layout"]
     assert lay == {"command": [0, 64], "base_ang_vel": [64, 67], "projected_gravity": [67, 70],
                    "joint_pos": [70, 99], "joint_vel": [99, 128], "actions": [128, 157], "history": [157, 1727]}

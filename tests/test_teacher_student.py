@@ -23,7 +23,7 @@ def _qmul(a, b):
 
 
 def make_clip(path, T=120, amp=0.2, seed=0):
-    """A synthetic SPEC clip (50 Hz): default pose + small arm/waist sinusoids, slow walk-in-place drift and yaw,
+    """A synthetic clip (FORMATS.md "Motion clip", 50 Hz): default pose + small arm/waist sinusoids, slow walk-in-place drift and yaw,
     feet on the floor; bodies by forward kinematics, velocities by finite differences (world frame)."""
     m = mujoco.MjModel.from_xml_path(str(TS.SCENE_XML))
     d = mujoco.MjData(m)
