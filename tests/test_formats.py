@@ -137,3 +137,16 @@ def checkpoint_keys() -> set:
 def onnx_keys() -> set:
     """The metadata_props keys of an exported ONNX FORMATS.md lists (test_ppo's short run compares them)."""
     return {k for r in DOC["ONNX metadata"][0][1:] for k in backticked(r[0])}
+
+
+def test_no_spec_or_issue_citations(repo_root):
+    """Comments cite FORMATS.md sections or the paper's equations/tables, never a spec file or an issue number
+    (neither is part of the repository)."""
+    pattern = re.compile(r"\b" + "SP" + r"EC\b|\bissues? " + r"\d")
+    files = sorted(repo_root.glob("*.py")) + sorted((repo_root / "tests").glob("*.py")) + [repo_root / "README.md",
+                                                                                          repo_root / "FORMATS.md"]
+    hits = [f"{f.name}:{i + 1}" for f in files for i, line in enumerate(f.read_text().splitlines())
+            if pattern.search(line)]
+    assert not hits, hits
+    readme = (repo_root / "README.md").read_text()
+    assert "(FORMATS.md)" in readme  # linked from the README
