@@ -447,7 +447,7 @@ def onnx_meta(path: str) -> dict:
     layout = {t["name"]: list(t["slice"]) for t in json.loads(md["observation_terms_layout"])}
     cmd = int(md.get("motion_command_dim", layout["command"][1]))
     hist = (layout["history"][1] - layout["history"][0]) // layout["history"][0] if "history" in layout else 0
-    if md.get("action_semantics") not in ("residual_joint_position", "joint_position"):
+    if md.get("action_semantics") not in ("residual_joint_position", "default_offset_joint_position", "joint_position"):
         raise EvalError(f"{path}: unknown action_semantics {md.get('action_semantics')}")
     if float(md.get("action_offset", 0) or 0) != 0.0:
         raise EvalError(f"{path}: action_offset != 0 is not supported")

@@ -355,3 +355,13 @@ def test_wrist_ref_zero(model):
     assert E.wrist_modes("zero,recorded", 2) == [True, False] and E.wrist_modes("zero", 3) == [True] * 3
     with pytest.raises(E.EvalError):
         E.wrist_modes("zero,recorded", 3)
+
+
+def test_exported_non_residual_onnx_is_read(tmp_path):
+    """yahmp_ppo.py --export-onnx of a --no-residual checkpoint (FORMATS.md "ONNX metadata": action_semantics
+    default_offset_joint_position) is evaluated as acting around the default pose."""
+    pytest.importorskip("onnx")
+    import yahmp_ppo as Y
+    ck = save_ckpt(tmp_path / "nores.pt", nominal_meta(residual=False))
+    meta = E.onnx_meta(str(Y.export_onnx(str(ck))))
+    assert meta["residual"] is False and meta["history"] == 10 and meta["obs_dim"] == 1727
