@@ -14,6 +14,8 @@ import yahmp_teacher_student as TS
 from conftest import backticked, formats_sections
 
 DOC = formats_sections()
+YAHMP1 = "yahmp-1 (`yahmp_ppo.py`, and the student of `yahmp_teacher_student.py`)"  # section headings
+TEACHER1 = "yahmp-teacher-1 (`yahmp_teacher_student.py --stage teacher`: `<run>/teacher/checkpoint.pt`)"
 
 
 def test_joint_order_default_pose_and_gains():
@@ -101,15 +103,16 @@ def test_privileged_and_teacher_layouts():
     doc = {k: [int(a), int(b)] for k, a, b in re.findall(r"`(\w+)` \[(\d+), (\d+)\)", nominal)}
     lay = TS.teacher_layout(True, 10, 12)
     assert doc == {k: v for k, v in lay["teacher_obs_layout"].items() if k in doc} and len(doc) >= 4
-    assert str(lay["teacher_obs_dim"]) in DOC["yahmp-teacher-1 (`yahmp_teacher_student.py --stage teacher`: `<run>/teacher/checkpoint.pt`)"][0][2][2]
+    assert str(lay["teacher_obs_dim"]) in DOC[TEACHER1][0][2][2]
 
 
 def test_checkpoint_meta_tables():
-    (top, meta) = DOC["yahmp-1 (`yahmp_ppo.py`, and the student of `yahmp_teacher_student.py`)"]
+    (top, meta) = DOC[YAHMP1]
     assert [k for r in meta[1:] for k in backticked(r[0])] == list(Y.checkpoint_meta(Y.Args()))
-    (extra,) = DOC["yahmp-teacher-1 (`yahmp_teacher_student.py --stage teacher`: `<run>/teacher/checkpoint.pt`)"]
+    (extra,) = DOC[TEACHER1]
     tmeta = TS.teacher_meta(TS.Args())
-    assert [k for r in extra[1:] for k in backticked(r[0])] == [k for k in tmeta if k not in Y.checkpoint_meta(Y.Args())]
+    base = Y.checkpoint_meta(Y.Args())
+    assert [k for r in extra[1:] for k in backticked(r[0])] == [k for k in tmeta if k not in base]
     assert set(tmeta) >= set(Y.checkpoint_meta(Y.Args()))
 
 
@@ -131,7 +134,7 @@ def test_actor_state_dict_table():
 
 def checkpoint_keys() -> set:
     """The top-level keys of a yahmp-1 checkpoint FORMATS.md lists (test_ppo's short run compares them)."""
-    return {backticked(r[0])[0] for r in DOC["yahmp-1 (`yahmp_ppo.py`, and the student of `yahmp_teacher_student.py`)"][0][1:]}
+    return {backticked(r[0])[0] for r in DOC[YAHMP1][0][1:]}
 
 
 def onnx_keys() -> set:

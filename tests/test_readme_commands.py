@@ -1,0 +1,203 @@
+"""Every fenced bash command of README.md, run in a tiny form, so that a README drifting from the code fails here.
+
+Each command (a `&&` chain counts as its parts) is either RUN (in a scratch folder laid out as the README
+assumes: `data/` made by the README's own convert/split commands, `runs/...` by its own training commands; tiny
+--num-envs/--iterations, 0.2 s of evaluation, --sim deployment with short phases), PARSED (ROS-only and
+multi-GPU commands: their arguments go through the script's tyro parser), CHECKED (a file the command names
+exists) or listed in NOT_RUN with the reason. A command in none of these fails the test, and so does a NOT_RUN
+entry that no README command matches."""
+import os
+import pickle
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+
+NOT_RUN = {  # README command (prefix) -> why it is neither run nor parsed here
+    "python3 -m venv .venv": "creates the virtual environment (.ci/run does it on a clean machine)",
+    ".venv/bin/pip install -r requirements.txt": "installs the requirements (.ci/run does it)",
+    ".venv/bin/python -m pytest -q tests": "the test suite that runs this test",
+    "source /opt/ros/jazzy/setup.bash": "ROS 2 set-up of the robot laptop (not a script of this repo)",
+    "source ~/unitree_ros2/cyclonedds_ws/install/setup.bash": "ROS 2 set-up of the robot laptop",
+    "export RMW_IMPLEMENTATION=rmw_cyclonedds_cpp": "DDS setting of the robot laptop",
+    "export CYCLONEDDS_URI=": "DDS setting of the robot laptop (its network interface)",
+    "python -c import rclpy; from unitree_hg.msg import LowCmd, LowState":
+        "needs a ROS 2 install (tests/test_deploy_ros.py builds rclpy + unitree_hg and runs the ROS path)",
+    "python3 -m venv --system-site-packages ~/yahmp-venv": "creates the robot laptop's virtual environment",
+    ". ~/yahmp-venv/bin/activate": "activates the robot laptop's virtual environment",
+    "pip install -r requirements.txt": "installs the requirements (.ci/run does it)",
+}
+CHECKED = {"export FASTDDS_DEFAULT_PROFILES_FILE=$PWD/ros2/fastdds_interop.xml": ROOT / "ros2" / "fastdds_interop.xml"}
+# the tiny form of each script's commands (appended: the last value of a flag wins)
+TINY = {
+    "yahmp_ppo.py": ["--num-envs", "2", "--iterations", "1", "--num-steps", "2", "--num-minibatches", "1",
+                     "--update-epochs", "1", "--device", "cpu", "--benchmark-iterations", "1"],
+    "yahmp_eval.py": ["--max-seconds", "0.2", "--num-procs", "1"],
+    "yahmp_deploy.py": ["--no-realtime", "--pre-damping-s", "0.1", "--approach-s", "0.2", "--duration", "0.4",
+                        "--end-hold-s", "0.1", "--exit-damping-s", "0.1"],  # 0.4 s: an untrained policy falls later
+    "yahmp_motions.py": [],
+}
+TINY["yahmp_teacher_student.py"] = TINY["yahmp_ppo.py"]
+RUN_DIRS = {"python yahmp_ppo.py": "runs/nominal",  # the checkpoints the later README commands name
+            "python yahmp_ppo.py --no-residual --history 20": "runs/nores"}
+DROPPED = {"--viewer": "needs a display"}  # flags left out of the run, with the reason
+
+
+def readme_commands() -> list[str]:
+    """The commands of the ```bash blocks (a line continues while a quote is open), `&&` chains split, trailing
+    comments dropped; each as its shell words joined by spaces."""
+    out = []
+    for block in re.findall(r"```bash\n(.*?)```", (ROOT / "README.md").read_text(), re.S):
+        pending = ""
+        for line in block.splitlines():
+            pending = f"{pending}\n{line}" if pending else line
+            try:
+                words = shlex.split(pending, comments=True)
+            except ValueError:  # an open quote: the command goes on
+                continue
+            pending = ""
+            part = []
+            for w in words + ["&&"]:
+                if w == "&&":
+                    if part:
+                        out.append(" ".join(part))
+                    part = []
+                else:
+                    part.append(w)
+        assert not pending, f"unclosed quote in a README command: {pending!r}"
+    return out
+
+
+def classify(cmd: str) -> tuple[str, str]:
+    """(kind, detail): run / parse / checked / not_run."""
+    not_run = [k for k in NOT_RUN if cmd.startswith(k)]
+    if not_run:
+        return "not_run", NOT_RUN[not_run[0]]
+    if cmd in CHECKED:
+        return "checked", str(CHECKED[cmd])
+    words = cmd.split()
+    if words[0] == "torchrun":
+        return "parse", "several processes (tests/test_ppo.py runs 2 gloo ranks on the CPU)"
+    script = next((w for w in words if w.startswith("yahmp_")), None)
+    if words[0] in ("python", "python3", ".venv/bin/python") and script in TINY:
+        if script == "yahmp_deploy.py" and "--sim" not in words:
+            return "parse", "the real robot over ROS 2"
+        return "run", script
+    return "unknown", ""
+
+
+def test_every_readme_command_is_covered():
+    cmds = readme_commands()
+    assert len(cmds) > 25
+    unknown = [c for c in cmds if classify(c)[0] == "unknown"]
+    assert not unknown, f"README commands neither run, parsed nor listed in NOT_RUN: {unknown}"
+    stale = [k for k in list(NOT_RUN) + list(CHECKED) if not any(c.startswith(k) for c in cmds)]
+    assert not stale, f"NOT_RUN / CHECKED entries that no README command matches: {stale}"
+    for cmd, path in CHECKED.items():
+        assert path.exists(), f"{cmd}: {path} does not exist"
+
+
+def _gl_env() -> dict:
+    """MUJOCO_GL for the video command: OSMesa where it exists (the eval's CPU default), else EGL (Mesa)."""
+    import ctypes.util
+    if ctypes.util.find_library("OSMesa"):
+        return {}
+    if ctypes.util.find_library("EGL"):
+        return {"MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
+    return {"no_gl": "1"}
+
+
+def _sources(work: Path):
+    """The source files the README's convert commands name, small (1 s of a built-in clip)."""
+    import yahmp_motions as M
+    with np.load(ROOT / "assets" / "motions" / "squat_slow.npz") as z:
+        q, pos, quat = z["joint_pos"][:50], z["body_pos_w"][:50, 0], z["body_quat_w"][:50, 0]
+        mjlab = {k: z[k][:50] if z[k].ndim else z[k] for k in z.files}
+    (work / "path/to/gmr_or_twist2").mkdir(parents=True)
+    with open(work / "path/to/gmr_or_twist2/dance1.pkl", "wb") as f:  # GMR: root_rot x, y, z, w
+        pickle.dump({"fps": 50.0, "root_pos": pos, "root_rot": quat[:, [1, 2, 3, 0]], "dof_pos": q}, f)
+    (work / "path/to/lafan1_csv").mkdir(parents=True)
+    idx = np.round(np.arange(30) * 50 / 30).astype(int)  # 30 Hz, as --fps 30 says
+    np.savetxt(work / "path/to/lafan1_csv/walk1.csv",
+               np.concatenate([pos[idx], quat[idx][:, [1, 2, 3, 0]], q[idx]], 1), delimiter=",")
+    (work / "path/to/mjlab_npz").mkdir(parents=True)
+    np.savez(work / "path/to/mjlab_npz/squat1.npz", **mjlab)
+    assert M.BODY_NAMES[0] == "pelvis"
+
+
+def test_readme_commands_run(tmp_path):
+    """Runs (or parses) every README command in dependency order: motions, training, evaluation, deployment."""
+    work = tmp_path
+    (work / "assets").symlink_to(ROOT / "assets")  # the scripts' default --motions assets/motions
+    _sources(work)
+    onnx = SHARED / "policies" / "g1_yahmp.onnx"
+    cats = SHARED / "motions" / "README.md"
+    if not cats.exists():
+        cats = work / "categories.md"
+        cats.write_text("| file | category |\n|---|---|\n| squat1.npz | squat |\n")
+    gl = _gl_env()
+    order = {"yahmp_motions.py": 0, "yahmp_ppo.py": 1, "yahmp_teacher_student.py": 1, "yahmp_eval.py": 2,
+             "yahmp_deploy.py": 3}
+    cmds = [(c, *classify(c)) for c in readme_commands()]
+    runs = sorted([x for x in cmds if x[1] == "run"], key=lambda x: order[x[2]])
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    env["PYTHONWARNINGS"] = "ignore"
+    for i, (cmd, _, script) in enumerate(runs):
+        words = cmd.split()
+        args = words[words.index(script) + 1:]
+        subst = {"runs/X/checkpoint.pt": "runs/nominal/checkpoint.pt", "runs/x/model.pt": "runs/nominal/checkpoint.pt",
+                 "A.pt": "runs/nominal/checkpoint.pt", "../shared/motions/README.md": str(cats),
+                 "../shared/policies/g1_yahmp.onnx": str(onnx if onnx.exists() else work / "runs/nominal/checkpoint.onnx")}
+        if script == "yahmp_eval.py" and "--video" in args:  # the first window of a test clip
+            first = next(ln for ln in (work / "data/test.txt").read_text().splitlines() if not ln.startswith("#"))
+            stem = Path(first.strip()).stem
+            subst[args[args.index("--video") + 1]] = f"{stem}@0s"
+        args = [subst.get(a, a) for a in args if a not in DROPPED]
+        extra = list(TINY[script])
+        if script in ("yahmp_ppo.py", "yahmp_teacher_student.py"):
+            if "--resume" in args:
+                extra[extra.index("--iterations") + 1] = "2"  # one more iteration (the total)
+            elif "--export-onnx" not in args and "--benchmark" not in args:
+                extra += ["--run-dir", RUN_DIRS.get(cmd, f"runs/cmd{i}")]
+        if script == "yahmp_eval.py" and "--out" not in args:
+            extra += ["--out", f"runs/eval{i}"]
+        if script == "yahmp_eval.py" and "--video" in args and "no_gl" in gl:
+            warnings.warn(f"no offscreen GL: `{cmd}` runs without --video")
+            j = args.index("--video")
+            del args[j:j + 2]
+        if script == "yahmp_deploy.py":
+            (work / "clips").mkdir(exist_ok=True)
+            shutil.copy(work / "data/clips/squat1.npz", work / "clips/dance.npz")
+        r = subprocess.run([sys.executable, str(ROOT / script), *args, *extra], cwd=work, capture_output=True,
+                           text=True, timeout=600, env={**env, **{k: v for k, v in gl.items() if k != "no_gl"}})
+        assert r.returncode == 0, f"README command `{cmd}` failed (rc {r.returncode}):\n{(r.stdout + r.stderr)[-3000:]}"
+        if script == "yahmp_eval.py" and "--video" in args:
+            assert list((work / "runs/eval_a").glob("video_*")), f"`{cmd}` wrote no video"
+    assert (work / "runs/nominal/checkpoint.onnx").exists() and (work / "runs/nores/checkpoint.pt").exists()
+    assert (work / "runs/eval_a/summary.json").exists() and (work / "data/train.txt").exists()
+    # ROS-only and multi-GPU commands: their arguments parse (the scripts' own tyro parsers)
+    import yahmp_deploy as D
+    import yahmp_ppo as Y
+    parsed = 0
+    for cmd, kind, _ in cmds:
+        if kind != "parse":
+            continue
+        words = cmd.split()
+        script = next(w for w in words if w.startswith("yahmp_"))
+        args = words[words.index(script) + 1:]
+        mod = {"yahmp_deploy.py": D, "yahmp_ppo.py": Y}[script]
+        a = tyro.cli(mod.Args, args=args)
+        assert isinstance(a, mod.Args)
+        parsed += 1
+    assert parsed >= 3
+    assert shutil.which("torchrun") or (Path(sys.executable).parent / "torchrun").exists()
