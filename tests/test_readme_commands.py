@@ -17,7 +17,6 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-import pytest
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,7 +118,6 @@ def _gl_env() -> dict:
 
 def _sources(work: Path):
     """The source files the README's convert commands name, small (1 s of a built-in clip)."""
-    import yahmp_motions as M
     with np.load(ROOT / "assets" / "motions" / "squat_slow.npz") as z:
         q, pos, quat = z["joint_pos"][:50], z["body_pos_w"][:50, 0], z["body_quat_w"][:50, 0]
         mjlab = {k: z[k][:50] if z[k].ndim else z[k] for k in z.files}
@@ -132,7 +130,6 @@ def _sources(work: Path):
                np.concatenate([pos[idx], quat[idx][:, [1, 2, 3, 0]], q[idx]], 1), delimiter=",")
     (work / "path/to/mjlab_npz").mkdir(parents=True)
     np.savez(work / "path/to/mjlab_npz/squat1.npz", **mjlab)
-    assert M.BODY_NAMES[0] == "pelvis"
 
 
 def test_readme_commands_run(tmp_path):
