@@ -6,13 +6,13 @@ Reimplements the nominal training pipeline of the YAHMP paper and every design a
     python yahmp_ppo.py --no-residual --history 20        # the "No residual" + "History-20" variant
     python yahmp_ppo.py --future 12                       # YAHMP-Future: the actor sees 12 commands ahead (~1 s)
     python yahmp_ppo.py --num-envs 8 --iterations 5 --device cpu --motions DIR   # a CPU smoke run (minutes)
-    python yahmp_ppo.py --benchmark                       # speed table (issue 7)
+    python yahmp_ppo.py --benchmark                       # speed table (README "Performance")
     python yahmp_ppo.py --resume runs/X/checkpoint.pt     # continue a run exactly
     python yahmp_ppo.py --export-onnx runs/X/checkpoint.pt  # ONNX actor for deployment
 
 Sections follow the paper: observations (eqs. 1-3), actions (4-6), actuation profile (7-8), rewards (reward
 table), terminations, reset and adaptive sampling, domain randomization (DR table), PPO (PPO table), logging.
-Conventions (model, clip format, observation layout, checkpoint) are those of the project's SPEC.md.
+Conventions (model, clip format, observation layout, checkpoint, ONNX metadata) are written down in FORMATS.md.
 """
 
 import csv
@@ -64,7 +64,7 @@ class Args:
 
     # ---- run settings ----
     motions: str = "assets/motions"
-    """motion library: a .npz clip, a directory (recursive), a .txt list file or a glob (SPEC clip format)"""
+    """motion library: a .npz clip, a directory (recursive), a .txt list file or a glob (FORMATS.md "Motion clip")"""
     num_envs: int = 8192
     """number of parallel simulated robots (in total: split evenly over torchrun ranks)"""
     iterations: int = 20000
@@ -131,7 +131,7 @@ class Args:
 
 
 # ======================================================================================================
-# ROBOT CONSTANTS (SPEC "Model"; paper's table "PD gains and action scales")
+# ROBOT CONSTANTS (FORMATS.md "Model"; paper's table "PD gains and action scales", tab:appendix_actuation)
 # ======================================================================================================
 JOINT_NAMES = [n + "_joint" for n in [
     "left_hip_pitch", "left_hip_roll", "left_hip_yaw", "left_knee", "left_ankle_pitch", "left_ankle_roll",
@@ -157,7 +157,7 @@ DEFAULT_JOINT_POS = np.array([
     (0.2 if n.startswith("left") else -0.2) if "shoulder_roll" in n else
     next((v for k, v in _DEFAULT.items() if k in n), 0.0) for n in JOINT_NAMES], dtype=np.float32)
 
-# motor -> (reflected armature I [kg m^2], effort limit tau_max [N m]); joint groups per SPEC
+# motor -> (reflected armature I [kg m^2], effort limit tau_max [N m]); joint groups: FORMATS.md "Motor classes"
 MOTORS = {"7520-14": (0.0101775, 88.0), "7520-22": (0.0251019, 139.0), "2x5020": (0.0072194, 50.0),
           "5020": (0.0036097, 25.0), "4010": (0.00425, 5.0)}
 
@@ -220,7 +220,7 @@ def load_model(profile: str) -> mujoco.MjModel:
 
 
 # ======================================================================================================
-# OBSERVATION LAYOUT (paper eqs. 1-3; SPEC "Observations": the released policy's layout)
+# OBSERVATION LAYOUT (paper eqs. 1-3; FORMATS.md "Observations": the released policy's layout)
 # ======================================================================================================
 FUTURE_SPACING = 4  # --future: control steps between the future commands (t+4, t+8, ...)
 
@@ -325,7 +325,7 @@ def rot6d(R):
 
 
 # ======================================================================================================
-# MOTION LIBRARY (SPEC "Motion clip format"): all clips in flat device tensors
+# MOTION LIBRARY (FORMATS.md "Motion clip"): all clips in flat device tensors
 # ======================================================================================================
 def resolve_motion_paths(spec: str) -> list[Path]:
     """A .npz file, a directory (recursive *.npz, sorted), a .txt list file (relative to its folder, '#'
@@ -384,9 +384,9 @@ class MotionLibrary:
     """All clips concatenated: frame g of clip c is row clip_start[c] + g of the flat tensors. Keeps only what
     the environment reads: joints and the pelvis + 13 tracked bodies (index 0 = pelvis, 1..13 = TRACKED_BODIES).
 
-    Storage per frame (issue 7 "Memory": 12,000 clips x 10 s x 50 Hz = 6 M frames in < 4 GB):
+    Storage per frame (README "Performance": 12,000 clips x 10 s x 50 Hz = 6 M frames in < 4 GB):
       command  (F, 71) float32  284 B  the fp32 clip values, bit for bit: joint_pos 29 | joint_vel 29 | pelvis
-                                       pos 3 | quat 4 | lin vel 3 | ang vel 3 (the actor's command c_t, eq. 1,
+                                       pos 3 | quat 4 | lin vel 3 | ang vel 3 (the actor's command c_t, eq. 2,
                                        and the pelvis terms of rewards/terminations read exactly these)
       body_i16 (F, 13, 6) int16 156 B  tracked bodies (rewards, terminations, metrics only): position offset
                                        from the ref pelvis in WORLD axes, fixed point 2^-14 m (|offset| < 2 m,
@@ -533,7 +533,8 @@ class MotionLibrary:
 
 
 # ======================================================================================================
-# ADAPTIVE SAMPLING OF CLIPS AND PHASES (issue 3): failure EMAs, O(log N) sampling by cumulative sums
+# ADAPTIVE SAMPLING OF CLIPS AND PHASES: failure EMAs, O(log N) sampling by cumulative sums
+# (paper Sec. "Reward, Reset, and Motion References")
 # ======================================================================================================
 class AdaptiveSampler:
     """Failures (not time-outs) kept as an EMA per clip and per phase bin (one bin per control step of each
@@ -656,42 +657,42 @@ class AdaptiveSampler:
 # ======================================================================================================
 # REWARD TERMS (paper's reward table; every term is multiplied by its weight and the control dt 0.02)
 # ======================================================================================================
-def base_pos_tracking(pelvis_pos, ref_pelvis_pos, sigma=0.3):
+def base_pos_tracking(pelvis_pos, ref_pelvis_pos, sigma):
     """exp(-||p_b - p^_b||^2 / sigma^2), world frame."""
     return torch.exp(-((pelvis_pos - ref_pelvis_pos) ** 2).sum(-1) / sigma**2)
 
 
-def base_ori_tracking(pelvis_quat, ref_pelvis_quat, sigma=0.4):
+def base_ori_tracking(pelvis_quat, ref_pelvis_quat, sigma):
     """exp(-angle(R^_b^T R_b)^2 / sigma^2)."""
     return torch.exp(-quat_angle(quat_mul(quat_conj(ref_pelvis_quat), pelvis_quat)) ** 2 / sigma**2)
 
 
-def body_pos_tracking(body_pos, ref_body_pos, sigma=0.3):
+def body_pos_tracking(body_pos, ref_body_pos, sigma):
     """exp(-mean_k ||p_k - p^_k||^2 / sigma^2) over the 13 tracked bodies (reference moved to the robot)."""
     return torch.exp(-((body_pos - ref_body_pos) ** 2).sum(-1).mean(-1) / sigma**2)
 
 
-def body_ori_tracking(body_quat, ref_body_quat, sigma=0.4):
+def body_ori_tracking(body_quat, ref_body_quat, sigma):
     """exp(-mean_k angle(R^_k^T R_k)^2 / sigma^2)."""
     return torch.exp(-(quat_angle(quat_mul(quat_conj(ref_body_quat), body_quat)) ** 2).mean(-1) / sigma**2)
 
 
-def body_lin_vel_tracking(body_lin_vel, ref_body_lin_vel, sigma=1.0):
+def body_lin_vel_tracking(body_lin_vel, ref_body_lin_vel, sigma):
     """exp(-mean_k ||v_k - v^_k||^2 / sigma^2)."""
     return torch.exp(-((body_lin_vel - ref_body_lin_vel) ** 2).sum(-1).mean(-1) / sigma**2)
 
 
-def body_ang_vel_tracking(body_ang_vel, ref_body_ang_vel, sigma=3.14):
+def body_ang_vel_tracking(body_ang_vel, ref_body_ang_vel, sigma):
     """exp(-mean_k ||w_k - w^_k||^2 / sigma^2)."""
     return torch.exp(-((body_ang_vel - ref_body_ang_vel) ** 2).sum(-1).mean(-1) / sigma**2)
 
 
-def joint_pos_tracking(q, ref_q, sigma=0.3):
+def joint_pos_tracking(q, ref_q, sigma):
     """exp(-mean_j (q_j - q^_j)^2 / sigma^2)."""
     return torch.exp(-((q - ref_q) ** 2).mean(-1) / sigma**2)
 
 
-def joint_vel_tracking(qd, ref_qd, sigma=2.0):
+def joint_vel_tracking(qd, ref_qd, sigma):
     """exp(-mean_j (qd_j - qd^_j)^2 / sigma^2)."""
     return torch.exp(-((qd - ref_qd) ** 2).mean(-1) / sigma**2)
 
@@ -717,18 +718,30 @@ def joint_limits(q, soft_lo, soft_hi):
     return (torch.clamp(soft_lo - q, min=0.0) + torch.clamp(q - soft_hi, min=0.0)).sum(-1)
 
 
-REWARD_WEIGHTS = {"base_pos_tracking": 0.5, "base_ori_tracking": 0.5, "body_pos_tracking": 1.0,
-                  "body_ori_tracking": 1.0, "body_lin_vel_tracking": 1.0, "body_ang_vel_tracking": 1.0,
-                  "joint_pos_tracking": 1.0, "joint_vel_tracking": 0.5, "excess_foot_force": -5e-4,
-                  "foot_slip": -0.1, "action_rate": -0.1, "joint_limits": -10.0}
-TRACKING_TERMS = [k for k, w in REWARD_WEIGHTS.items() if w > 0]
+# name -> (term function, weight, sigma): the paper's reward table (tab:appendix_reward), read by reward_terms()
+# and by the logging (reward/<name>); sigma None for the penalties. Changing a reward is one line here.
+REWARDS = {
+    "base_pos_tracking": (base_pos_tracking, 0.5, 0.3),
+    "base_ori_tracking": (base_ori_tracking, 0.5, 0.4),
+    "body_pos_tracking": (body_pos_tracking, 1.0, 0.3),
+    "body_ori_tracking": (body_ori_tracking, 1.0, 0.4),
+    "body_lin_vel_tracking": (body_lin_vel_tracking, 1.0, 1.0),
+    "body_ang_vel_tracking": (body_ang_vel_tracking, 1.0, 3.14),
+    "joint_pos_tracking": (joint_pos_tracking, 1.0, 0.3),
+    "joint_vel_tracking": (joint_vel_tracking, 0.5, 2.0),
+    "excess_foot_force": (excess_foot_force, -5e-4, None),
+    "foot_slip": (foot_slip, -0.1, None),
+    "action_rate": (action_rate, -0.1, None),
+    "joint_limits": (joint_limits, -10.0, None),
+}
+TRACKING_TERMS = [k for k, (_, w, _) in REWARDS.items() if w > 0]
 
 # Warp overflow bits that mean dropped contacts / constraint rows (the world is reset and counted) vs the
 # solver's iteration limits (counted only: the step is still valid, merely less converged)
 BUFFER_OVERFLOW = 0b110111111  # NEFC, NJMAX_NNZ, BROADPHASE, NARROWPHASE, CCD, HFIELD, NVMAX, EPA_HORIZON
 SOLVER_LIMIT = 0b11 << 9  # ITERATIONS, LS_ITERATIONS
 
-# terminations (issue 3): thresholds
+# terminations (paper Sec. "Reward, Reset, and Motion References"): thresholds
 PELVIS_HEIGHT_ERR, GRAVITY_Z_ERR, EE_HEIGHT_ERR = 0.25, 0.8, 0.25
 
 
@@ -864,17 +877,14 @@ class TrackingEnv:
         self.arm_joints = torch.tensor([[JOINT_NAMES.index((n if n.startswith("waist") else f"{s}_{n}") + "_joint")
                                          for n in chain] for s in ("left", "right")], device=dev)  # (2, 10)
 
-        # ---- statistics accumulated on the device, read at logging time ----
-        self.stat_names = ["episodes", "episode_len", "fail_pelvis_height", "fail_gravity", "fail_ee_height",
-                           "timeout_clip_end", "timeout_max_len", "nan_reset", "overflow_worlds", "solver_iter_limit",
-                           "steps",
-                           "e_base_p", "e_base_R", "e_bodies_p", "e_bodies_R", "e_q", "e_qd", "max_nacon"]
-        self.stats = torch.zeros(len(self.stat_names), dtype=torch.float64, device=dev)
-        self.ep_terms = torch.zeros(N, len(REWARD_WEIGHTS), **f32)
-        self.stat_terms = torch.zeros(len(REWARD_WEIGHTS), dtype=torch.float64, device=dev)
+        # ---- statistics accumulated on the device, read at logging time (read_stats) ----
+        self.stats: dict[str, torch.Tensor] = {}  # name -> float64 sum since the last read; filled by step()
+        self._stats_sum = None  # (len(stats),) the same sums stacked in the dict's key order (one add per step)
+        self.max_contacts = torch.zeros((), dtype=torch.float64, device=dev)  # max over steps of contacts/world
+        self.ep_terms = torch.zeros(N, len(REWARDS), **f32)  # weighted reward terms of the running episodes
         self.timing = None  # dict name -> seconds, only in --benchmark mode
-        self._num_envs_t, self._zero_t = torch.tensor(float(N), device=dev), torch.zeros((), device=dev)
-        # ranges (issue 3 / DR table) as device constants: no host-to-device copy inside the step
+        self._num_envs_t = torch.tensor(float(N), device=dev)
+        # reset and push ranges (DR table, tab:appendix_dr) as device constants: no host-to-device copy inside the step
         self._range = {"reset_pos": torch.tensor([0.05, 0.05, 0.01], **f32),
                        "reset_rpy": torch.tensor([0.1, 0.1, 0.2], **f32),
                        "push": torch.tensor([0.5, 0.5, 0.2, 0.52, 0.52, 0.78], **f32)}
@@ -1067,37 +1077,38 @@ class TrackingEnv:
         return ref, rs, self.reference_moved_to_robot(ref, rs["pelvis_pos"], rs["pelvis_quat"])
 
     def reward_terms(self, action: Optional[torch.Tensor] = None, ctx=None) -> dict[str, torch.Tensor]:
-        """Unweighted reward terms (N,) of the current state against the reference at the current frames."""
+        """Unweighted reward terms (N,) of the current state against the reference at the current frames: each
+        REWARDS entry's function on its inputs below, with the table's sigma (in the table's order)."""
         ref, rs, mv = self.tracking_context() if ctx is None else ctx
         action = self.last_action if action is None else action
         fz = self.foot_force[:, :, 2]
         foot_v = rs["body_lin_vel"][:, self.feet_idx, :2]
-        return {
-            "base_pos_tracking": base_pos_tracking(rs["pelvis_pos"], ref["pos"][:, 0]),
-            "base_ori_tracking": base_ori_tracking(rs["pelvis_quat"], ref["quat"][:, 0]),
-            "body_pos_tracking": body_pos_tracking(rs["body_pos"], mv["pos"]),
-            "body_ori_tracking": body_ori_tracking(rs["body_quat"], mv["quat"]),
-            "body_lin_vel_tracking": body_lin_vel_tracking(rs["body_lin_vel"], mv["lin_vel"]),
-            "body_ang_vel_tracking": body_ang_vel_tracking(rs["body_ang_vel"], mv["ang_vel"]),
-            "joint_pos_tracking": joint_pos_tracking(rs["q"], ref["q"]),
-            "joint_vel_tracking": joint_vel_tracking(rs["qd"], ref["qd"]),
-            "excess_foot_force": excess_foot_force(fz),
-            "foot_slip": foot_slip(fz, foot_v),
-            "action_rate": action_rate(action, self.last_action),
-            "joint_limits": joint_limits(rs["q"], self.soft_lo, self.soft_hi),
+        inputs = {
+            "base_pos_tracking": (rs["pelvis_pos"], ref["pos"][:, 0]),
+            "base_ori_tracking": (rs["pelvis_quat"], ref["quat"][:, 0]),
+            "body_pos_tracking": (rs["body_pos"], mv["pos"]),
+            "body_ori_tracking": (rs["body_quat"], mv["quat"]),
+            "body_lin_vel_tracking": (rs["body_lin_vel"], mv["lin_vel"]),
+            "body_ang_vel_tracking": (rs["body_ang_vel"], mv["ang_vel"]),
+            "joint_pos_tracking": (rs["q"], ref["q"]),
+            "joint_vel_tracking": (rs["qd"], ref["qd"]),
+            "excess_foot_force": (fz,),
+            "foot_slip": (fz, foot_v),
+            "action_rate": (action, self.last_action),
+            "joint_limits": (rs["q"], self.soft_lo, self.soft_hi),
         }
+        return {k: fn(*inputs[k]) if sigma is None else fn(*inputs[k], sigma) for k, (fn, _, sigma) in REWARDS.items()}
 
-    def tracking_errors(self, ctx=None) -> torch.Tensor:
-        """The six evaluation metrics per env (N, 6): e_base_p, e_base_R, e_bodies_p, e_bodies_R (9 eval bodies,
-        reference moved to the robot), e_q, e_qd (mean absolute joint errors)."""
+    def tracking_errors(self, ctx=None) -> dict[str, torch.Tensor]:
+        """The six evaluation metrics per env, name -> (N,): e_base_p, e_base_R (pelvis, world frame), e_bodies_p,
+        e_bodies_R (9 eval bodies, reference moved to the robot), e_q, e_qd (mean absolute joint errors)."""
         ref, rs, mv = self.tracking_context() if ctx is None else ctx
         e = self.eval_idx
-        return torch.stack([
-            (rs["pelvis_pos"] - ref["pos"][:, 0]).norm(dim=-1),
-            quat_angle(quat_mul(quat_conj(ref["quat"][:, 0]), rs["pelvis_quat"])),
-            (rs["body_pos"][:, e] - mv["pos"][:, e]).norm(dim=-1).mean(-1),
-            quat_angle(quat_mul(quat_conj(mv["quat"][:, e]), rs["body_quat"][:, e])).mean(-1),
-            (rs["q"] - ref["q"]).abs().mean(-1), (rs["qd"] - ref["qd"]).abs().mean(-1)], -1)
+        return {"e_base_p": (rs["pelvis_pos"] - ref["pos"][:, 0]).norm(dim=-1),
+                "e_base_R": quat_angle(quat_mul(quat_conj(ref["quat"][:, 0]), rs["pelvis_quat"])),
+                "e_bodies_p": (rs["body_pos"][:, e] - mv["pos"][:, e]).norm(dim=-1).mean(-1),
+                "e_bodies_R": quat_angle(quat_mul(quat_conj(mv["quat"][:, e]), rs["body_quat"][:, e])).mean(-1),
+                "e_q": (rs["q"] - ref["q"]).abs().mean(-1), "e_qd": (rs["qd"] - ref["qd"]).abs().mean(-1)}
 
     # ------------------------------------------------------------------ terminations
     def terminations(self, ctx=None) -> dict[str, torch.Tensor]:
@@ -1280,7 +1291,7 @@ class TrackingEnv:
         self.foot_force = self.foot_contact_forces()
         ctx = self.tracking_context()
         terms = self.reward_terms(action, ctx)
-        weighted = torch.stack([REWARD_WEIGHTS[k] * CONTROL_DT * v for k, v in terms.items()], -1)  # (N, 12)
+        weighted = torch.stack([REWARDS[k][1] * CONTROL_DT * v for k, v in terms.items()], -1)  # (N, 12)
         reward = weighted.sum(-1)
         self.ep_terms += weighted
         self.last_action.copy_(action)
@@ -1301,17 +1312,23 @@ class TrackingEnv:
         self.sampler.record_failures(self.clip, self.frame, failed)
         self.sampler.completions.index_add_(0, self.clip, (clip_end & ~terminated).float())
         errs = self.tracking_errors(ctx)
-        errs = torch.where(bad[:, None], torch.zeros_like(errs), errs)
+        err_sums = torch.where(bad[:, None], 0.0, torch.stack(list(errs.values()), -1)).sum(0)  # (6,) errs' order
         donef = done.float()
-        self.stats += torch.stack([
-            donef.sum(), (donef * self.episode_step).sum(), (fails["fail_pelvis_height"] & ~bad).float().sum(),
-            (fails["fail_gravity"] & ~bad).float().sum(), (fails["fail_ee_height"] & ~bad).float().sum(),
-            (clip_end & truncated).float().sum(),
-            (max_len & ~clip_end & truncated).float().sum(), nan.float().sum(), overflow.float().sum(),
-            ((self.overflow & SOLVER_LIMIT) != 0).float().sum(),
-            self._num_envs_t, *errs.sum(0), self._zero_t]).double()
-        self.stats[-1] = torch.maximum(self.stats[-1], self.nacon[0].double() / self.N)
-        self.stat_terms += (donef[:, None] * self.ep_terms).sum(0).double()
+        step_stats = {  # name -> 0-d tensor summed over this step's envs; the tag groups are read_stats' scalars
+            "episodes": donef.sum(), "episode_len": (donef * self.episode_step).sum(), "steps": self._num_envs_t,
+            "nan_resets": nan.float().sum(), "overflow_resets": overflow.float().sum(),
+            "solver_iter_limit": ((self.overflow & SOLVER_LIMIT) != 0).float().sum(),
+            **{f"termination/{k}": (v & ~bad).float().sum() for k, v in fails.items()},
+            "termination/timeout_clip_end": (clip_end & truncated).float().sum(),
+            "termination/timeout_max_len": (max_len & ~clip_end & truncated).float().sum(),
+            **{f"tracking/{k}": v for k, v in zip(errs, err_sums)},
+            **{f"reward/{k}": v for k, v in zip(terms, (donef[:, None] * self.ep_terms).sum(0))},  # ended episodes
+        }
+        if not self.stats:  # first step: one float64 accumulator; the dict holds a named view of each entry
+            self._stats_sum = torch.zeros(len(step_stats), dtype=torch.float64, device=self.device)
+            self.stats = dict(zip(step_stats, self._stats_sum.unbind()))
+        self._stats_sum += torch.stack(list(step_stats.values())).double()
+        self.max_contacts.copy_(torch.maximum(self.max_contacts, self.nacon[0].double() / self.N))
         self._tick("obs_reward_reset")
 
         # critic input of the pre-reset state (bootstrap of time-outs), then reset, then the new observation
@@ -1327,27 +1344,29 @@ class TrackingEnv:
         return obs, critic, reward, terminated, truncated, terminal_critic
 
     def read_stats(self) -> dict[str, float]:
-        """Host copy of the statistics since the last call (one sync; logging only), then cleared."""
-        s = dict(zip(self.stat_names, self.stats.tolist()))
-        t = self.stat_terms.tolist()
-        self.stats.zero_()
-        self.stat_terms.zero_()
+        """Tensorboard scalars of the statistics since the last call (one host sync; logging only), then cleared:
+        termination/* per episode, tracking/* per env step, reward/<term> weighted sum per episode."""
+        if not self.stats:
+            return {}
+        values = torch.cat([self._stats_sum, self.max_contacts[None]]).tolist()
+        s = dict(zip([*self.stats, "max_contacts"], values))
+        self._stats_sum.zero_()
+        self.max_contacts.zero_()
         n_ep, steps = max(s["episodes"], 1.0), max(s["steps"], 1.0)
         out = {"episode/length_s": s["episode_len"] / n_ep * CONTROL_DT, "episode/count": s["episodes"],
-               "env/nan_resets": s["nan_reset"], "env/overflow_resets": s["overflow_worlds"],
+               "env/nan_resets": s["nan_resets"], "env/overflow_resets": s["overflow_resets"],
                "env/solver_iter_limit_frac": s["solver_iter_limit"] / steps,
-               "env/contacts_per_world": s["max_nacon"]}
-        for k in ["fail_pelvis_height", "fail_gravity", "fail_ee_height", "timeout_clip_end", "timeout_max_len"]:
-            out[f"termination/{k}"] = s[k] / n_ep
-        for k in ["e_base_p", "e_base_R", "e_bodies_p", "e_bodies_R", "e_q", "e_qd"]:
-            out[f"tracking/{k}"] = s[k] / steps
-        for k, v in zip(REWARD_WEIGHTS, t):
-            out[f"reward/{k}"] = v / n_ep
+               "env/contacts_per_world": s["max_contacts"]}
+        for k, v in s.items():
+            if k.startswith(("termination/", "reward/")):
+                out[k] = v / n_ep
+            elif k.startswith("tracking/"):
+                out[k] = v / steps
         return out
 
 
 # ======================================================================================================
-# NETWORKS (SPEC "Actor network": Normalizer, HistoryEncoder, mlp, Actor copied verbatim)
+# NETWORKS (FORMATS.md "Actor network": Normalizer, HistoryEncoder, mlp, Actor copied verbatim)
 # ======================================================================================================
 class Normalizer(nn.Module):
     """Running mean/std of the inputs (updated from rollouts); y = (x - mean) / (std + 1e-2)."""
@@ -1554,7 +1573,7 @@ def compute_gae(rewards, values, dones, last_value, gamma, lam):
 
 
 # ======================================================================================================
-# CHECKPOINTS AND ONNX EXPORT (SPEC "Checkpoint")
+# CHECKPOINTS AND ONNX EXPORT (FORMATS.md "Checkpoints", "ONNX metadata")
 # ======================================================================================================
 def checkpoint_meta(args: Args) -> dict:
     prof, lay = actuation_profile(args.actuation), obs_layout(args.ref_vel, args.history, args.future)

@@ -19,7 +19,7 @@ def model():
 
 
 def make_clip(m, T=60, amp=0.2, seed=0):
-    """A synthetic SPEC clip: q_nom + small sinusoids, pelvis height so that the feet touch the floor; bodies by FK,
+    """A synthetic clip (FORMATS.md "Motion clip"): q_nom + small sinusoids, pelvis height so that the feet touch the floor; bodies by FK,
     velocities by finite differences (world-frame angular velocity from consecutive quaternions)."""
     rng = np.random.default_rng(seed)
     d = mujoco.MjData(m)
@@ -251,6 +251,27 @@ def test_main_end_to_end_and_refusals(model, tmp_path):
         E.main(E.Args(ckpt=[str(ck1)], motions=str(clips), sim="mujoco", out=str(out), num_procs=1))
 
 
+def test_one_policy_several_wrist_refs_and_parse_time_choices(model, tmp_path, capsys):
+    """--wrist-ref zero,recorded with one policy: one row per value (the README's Results command); the zeroed row
+    equals a run with --wrist-ref zero alone. --sim is a choice tyro checks while parsing (before any clip loads)."""
+    clips = tmp_path / "clips"; clips.mkdir()
+    save_clip(model, clips / "a.npz", make_clip(model, T=30, amp=0.3))
+    ck = save_ckpt(tmp_path / "zero.pt", nominal_meta(), zero_output=True)
+    common = dict(ckpt=[str(ck)], motions=str(clips), sim="mujoco", num_procs=1, no_plots=True)
+    s = E.main(E.Args(wrist_ref="zero,recorded", out=str(tmp_path / "both"), **common))
+    assert list(s["results"]) == ["zero-wrists-zero", "zero-wrists-recorded"]
+    z = E.main(E.Args(wrist_ref="zero", out=str(tmp_path / "zero"), **common))["results"]["zero"]
+    assert s["results"]["zero-wrists-zero"]["all"]["e_q"] == z["all"]["e_q"]
+    assert s["results"]["zero-wrists-recorded"]["all"]["e_q"] != z["all"]["e_q"]
+    with pytest.raises(E.EvalError, match="once per policy"):
+        E.main(E.Args(wrist_ref="zero,recorded,zero", ckpt=[str(ck), str(ck)], motions=str(clips), sim="mujoco"))
+    with pytest.raises(E.EvalError, match="trace-joint"):
+        E.main(E.Args(trace_joint="knee", out=str(tmp_path / "x"), **common))
+    with pytest.raises(SystemExit):
+        E.tyro.cli(E.Args, args=["--ckpt", str(ck), "--sim", "bullet"])
+    assert "bullet" in capsys.readouterr().err
+
+
 def test_windows_and_max_seconds(model, tmp_path):
     save_clip(model, tmp_path / "a.npz", make_clip(model, T=251))
     u = E.make_units([tmp_path / "a.npz"], 0, 2.0)
@@ -267,7 +288,7 @@ def test_onnx_metadata_matches_nominal_config(shared_dir, model):
     kp, kd, alpha, tau = E.mechanics_gains()
     assert meta["joint_names"] == E.JOINT_NAMES and meta["tracked_bodies"] == E.TRACKED_BODIES
     assert meta["anchor_body"] == "pelvis" and meta["residual"] and meta["ref_vel"] and meta["history"] == 10
-    np.testing.assert_allclose(meta["kp"], kp, rtol=1e-5)  # SPEC armature is rounded to 6 digits (0.0101775 vs 0.01017752)
+    np.testing.assert_allclose(meta["kp"], kp, rtol=1e-5)  # the motor table's armature is rounded to 6 digits (0.0101775 vs 0.01017752)
     np.testing.assert_allclose(meta["kd"], kd, rtol=1e-5)
     np.testing.assert_allclose(meta["action_scale"], alpha, rtol=1e-5)
     np.testing.assert_allclose(meta["default_joint_pos"], E.DEFAULT_JOINT_POS, atol=1e-6)
@@ -279,9 +300,9 @@ def test_onnx_metadata_matches_nominal_config(shared_dir, model):
     assert meta["physics_dt"] == 0.005 and meta["control_dt"] == 0.02
 
 
-def test_onnx_graph_equals_spec_actor(shared_dir):
-    """The ONNX graph unflattens history as Reshape [1, 10, -1] + Transpose: time-major blocks, as the SPEC Actor's
-    view(-1, H, block).transpose(1, 2); loading its weights into the SPEC Actor reproduces its actions."""
+def test_onnx_graph_equals_our_actor(shared_dir):
+    """The ONNX graph unflattens history as Reshape [1, 10, -1] + Transpose: time-major blocks, as the Actor's
+    view(-1, H, block).transpose(1, 2); loading its weights into the Actor (FORMATS.md "Actor network") reproduces its actions."""
     onnx = pytest.importorskip("onnx")
     from onnx import numpy_helper
     path = shared_dir / "policies" / "g1_yahmp.onnx"
@@ -334,3 +355,13 @@ def test_wrist_ref_zero(model):
     assert E.wrist_modes("zero,recorded", 2) == [True, False] and E.wrist_modes("zero", 3) == [True] * 3
     with pytest.raises(E.EvalError):
         E.wrist_modes("zero,recorded", 3)
+
+
+def test_exported_non_residual_onnx_is_read(tmp_path):
+    """yahmp_ppo.py --export-onnx of a --no-residual checkpoint (FORMATS.md "ONNX metadata": action_semantics
+    default_offset_joint_position) is evaluated as acting around the default pose."""
+    pytest.importorskip("onnx")
+    import yahmp_ppo as Y
+    ck = save_ckpt(tmp_path / "nores.pt", nominal_meta(residual=False))
+    meta = E.onnx_meta(str(Y.export_onnx(str(ck))))
+    assert meta["residual"] is False and meta["history"] == 10 and meta["obs_dim"] == 1727
