@@ -85,6 +85,8 @@ class Args:
     """--sim warp: constraint rows per world (hard limit; overflow is reported)"""
     nconmax: int = 64
     """--sim warp: contacts per world (pooled)"""
+    verbose: bool = False
+    """--sim warp: print the time per control step split into policy, physics and observation/metrics (synchronizes the device at each phase), worlds and steps/s"""
     box_points: int = 50
     """box plots: at most this many random clips drawn as translucent points"""
     seed: int = 0
@@ -465,7 +467,7 @@ class OnnxPolicy:
 
     def __init__(self, path: str):
         import onnxruntime as ort
-        self.meta = onnx_meta(path)
+        self.path, self.meta = path, onnx_meta(path)
         check_meta(self.meta, path)
         so = ort.SessionOptions(); so.intra_op_num_threads = 1; so.inter_op_num_threads = 1
         self.sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
@@ -635,7 +637,7 @@ def clip_metrics(rec: dict, clip: dict, eval_ids: list[int]) -> dict:
         out[f"tau_max_{g}"] = float(np.max(t)) if t.size and np.all(np.isfinite(t)) else float("nan")
     total = max(rec["n"] - 1, 1)
     out["success"] = bool(rec["fail_step"] < 0 and rec["flag"] == "")
-    out["completion"] = 1.0 if out["success"] else rec["fail_step"] / total
+    out["completion"] = 1.0 if rec["fail_step"] < 0 else rec["fail_step"] / total  # a flagged full run is complete
     out["fail_step"] = int(rec["fail_step"])
     out["steps"] = int(rec["n"])
     out["seconds"] = (rec["n"] - 1) * CONTROL_DT
@@ -981,84 +983,331 @@ def write_trace_plot(out: Path, trace: dict, clip: str, joint: str, policy: str)
 
 
 # ----------------------------------------------------------------------------------------------------------
-# --sim warp: all clips in parallel, one world per clip, padded to the longest, finished worlds frozen
+# --sim warp: all clips in parallel, one world per clip, padded to the longest, finished worlds frozen. The control
+# loop runs on the device (torch views of the Warp arrays, no per-step host copy): reference tensors stacked once,
+# observation and history, the policy, the failure tests and the metric sums; results are read back once per batch.
 # ----------------------------------------------------------------------------------------------------------
 WARP_SIZE_OVERFLOW = 1 | 2 | 4 | 8 | 16 | 128  # NEFC, NJMAX_NNZ, BROADPHASE, NARROWPHASE, CCD, NVMAX: rows/contacts dropped
+WARP_FLAGS = ["", "unstable", "warp overflow"]  # rollout_warp's per-world flag codes
+
+
+def resolve_device(spec: str) -> torch.device:
+    """The device with its index: "cuda" -> cuda:0 (torch.cuda.set_device, streams and Warp need one), "cuda:N"
+    and "cpu" kept."""
+    try:
+        dev = torch.device(spec)
+    except RuntimeError as e:
+        raise SystemExit(f"error: --device {spec!r} is not a device ({e})") from None
+    if dev.type not in ("cuda", "cpu"):
+        raise SystemExit(f"error: --device {spec!r}: only cuda, cuda:N and cpu are supported")
+    return torch.device("cuda", 0) if dev.type == "cuda" and dev.index is None else dev
+
+
+def share_cuda_stream(wp, dev: torch.device):
+    """One CUDA stream for torch and Warp, so torch ops and Warp kernels (and the captured physics graph) are
+    ordered without host syncs: torch's current stream becomes Warp's stream of `dev` (indexed)."""
+    torch.cuda.set_device(dev)
+    stream = wp.get_stream(str(dev))
+    torch.cuda.set_stream(torch.cuda.ExternalStream(stream.cuda_stream, device=dev))
+
+
+def captured(wp, fn, device: str):
+    """fn() recorded once as a CUDA graph (its kernels must be loaded: run it once before), replayed by the returned
+    function; Model/Data arrays must then be written in place. GC off while recording (a destructor in a graph
+    corrupts it)."""
+    import gc
+    gc.disable()
+    try:
+        with wp.ScopedCapture(device=device) as cap:
+            fn()
+    finally:
+        gc.enable()
+    return lambda: wp.capture_launch(cap.graph)
+
+
+# the numpy quaternion helpers above in torch (the same formulas), for the device rollout
+def quat_mul_t(a, b):
+    aw, ax, ay, az = a.unbind(-1); bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def quat_conj_t(q):
+    return torch.cat([q[..., :1], -q[..., 1:]], -1)
+
+
+def quat_rotate_t(q, v):
+    w, u = q[..., :1], q[..., 1:]
+    t = 2 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
+
+
+def quat_rotate_inv_t(q, v):
+    return quat_rotate_t(quat_conj_t(q), v)
+
+
+def yaw_quat_t(q):
+    w, x, y, z = q.unbind(-1)
+    yaw = torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    zero = torch.zeros_like(yaw)
+    return torch.stack([torch.cos(yaw / 2), zero, zero, torch.sin(yaw / 2)], -1)
+
+
+def quat_angle_t(a, b):
+    r = quat_mul_t(quat_conj_t(a), b)
+    return 2 * torch.atan2(r[..., 1:].norm(dim=-1), r[..., 0].abs())
+
+
+def proprioception_t(qpos, qvel, last_action, q_nom, down):
+    """proprioception() for all worlds on the device (float64 in, float32 out); down = [0, 0, -1] per world."""
+    grav = quat_rotate_inv_t(qpos[:, 3:7], down)
+    return torch.cat([qvel[:, 3:6], grav, qpos[:, 7:] - q_nom, qvel[:, 6:], last_action], 1).float()
+
+
+def step_errors_t(qpos, qvel, xpos, xquat, ref_p, ref_q, ref_jp, ref_jv):
+    """step_errors() of one control step for all worlds (float64): (N, 6) in ERROR_METRICS order. xpos, xquat: the
+    robot's 9 evaluation bodies (N, 9, 3|4); ref_p, ref_q: the reference pelvis, then the 9 bodies (N, 10, 3|4)."""
+    q_yaw = yaw_quat_t(quat_mul_t(qpos[:, 3:7], quat_conj_t(ref_q[:, 0])))[:, None].expand(-1, 9, 4)
+    anchor = torch.cat([qpos[:, None, :2], ref_p[:, :1, 2:3]], -1)  # (N, 1, 3)
+    b_rp = quat_rotate_t(q_yaw, ref_p[:, 1:] - ref_p[:, :1]) + anchor
+    b_rq = quat_mul_t(q_yaw, ref_q[:, 1:])
+    return torch.stack([(qpos[:, :3] - ref_p[:, 0]).norm(dim=-1), quat_angle_t(ref_q[:, 0], qpos[:, 3:7]),
+                        (xpos - b_rp).norm(dim=-1).mean(-1), quat_angle_t(b_rq, xquat).mean(-1),
+                        (qpos[:, 7:] - ref_jp).norm(dim=-1), (qvel[:, 6:] - ref_jv).norm(dim=-1)], 1)
+
+
+def onnx_actor(policy: "OnnxPolicy"):
+    """The ONNX graph as the SPEC Actor with its weights (normalizer Sub/Div, encoder Conv/Conv/Gemm, MLP Gemms and
+    LayerNorm, as in the released policy and yahmp_ppo.py --export-onnx), checked against onnxruntime on random
+    inputs; None if the graph has another shape or the actions differ."""
+    import onnx
+    from onnx import numpy_helper
+    meta = policy.meta
+    try:
+        g = onnx.load(policy.path).graph
+        init = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+        nodes = list(g.node)
+        sub = next(n for n in nodes if n.op_type == "Sub" and n.input[0] == g.input[0].name)
+        div = next(n for n in nodes if n.op_type == "Div" and n.input[0] == sub.output[0])
+        mean, denom = init[sub.input[1]].reshape(-1), init[div.input[1]].reshape(-1)  # denom = std + 1e-2
+        layers = [n for n in nodes if n.op_type in ("Conv", "Gemm", "LayerNormalization")]
+        names = (["encoder.net.0", "encoder.net.2", "encoder.net.5"] if meta["history"] > 0 else []) + [
+            "mlp.0", "mlp.2", "mlp.4", "mlp.6", "mlp.7", "mlp.9"]
+        if len(layers) != len(names):
+            return None
+        actor = Actor(meta["block_dim"], meta["history"])
+        sd = {"normalizer.mean": mean, "normalizer.var": (denom - 1e-2) ** 2, "normalizer.count": np.array(1.0),
+              "log_std": np.zeros(29)}
+        for n, name in zip(layers, names):
+            attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
+            w = init[n.input[1]]
+            if n.op_type == "Gemm":
+                if attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0 or attrs.get("transA", 0):
+                    return None
+                w = w if attrs.get("transB", 0) else w.T
+            sd[name + ".weight"], sd[name + ".bias"] = w, init[n.input[2]]
+        actor.load_state_dict({k: torch.as_tensor(np.array(v, np.float64 if k.endswith("count") else np.float32))
+                               for k, v in sd.items()})
+    except (StopIteration, KeyError, IndexError, RuntimeError, ValueError):
+        return None
+    actor.eval()
+    x = (mean + denom * np.random.default_rng(0).normal(size=(4, len(mean)))).astype(np.float32)
+    with torch.no_grad():
+        a = actor(torch.from_numpy(x)).numpy()
+    b = policy(x)
+    return actor if np.allclose(a, b, rtol=1e-4, atol=1e-4 * (1 + np.abs(b).max())) else None
+
+
+def device_policy(policy, dev: torch.device):
+    """The policy as a function on the device, (N, obs_dim) float32 -> (N, 29) float32 actions: a checkpoint's Actor,
+    or an ONNX policy with the Actor's graph (onnx_actor), moved to the device; any other ONNX runs in onnxruntime
+    on the host (one copy each way per control step). Another policy kind can be passed as such a function."""
+    if isinstance(policy, TorchPolicy):
+        actor = policy.to(str(dev)).actor
+    elif isinstance(policy, OnnxPolicy):
+        actor = onnx_actor(policy)
+        if actor is None:
+            print(f"[eval] warp: {policy.path}: not the Actor's graph, onnxruntime on the host", flush=True)
+            return lambda obs: torch.from_numpy(policy(obs.cpu().numpy())).to(dev, torch.float32)
+        actor = actor.to(dev)
+    else:
+        return policy
+    return torch.no_grad()(actor)
+
+
+class StepTimer:
+    """--verbose: wall seconds per phase of the control step, the device synchronized at each phase's end."""
+
+    def __init__(self, on: bool, cuda: bool):
+        self.on, self.cuda, self.seconds, self.last = on, cuda, {}, time.perf_counter()
+
+    def __call__(self, phase: str):
+        if self.on:
+            if self.cuda:
+                torch.cuda.synchronize()
+            now = time.perf_counter()
+            self.seconds[phase] = self.seconds.get(phase, 0.0) + now - self.last
+            self.last = now
 
 
 def rollout_warp(m: mujoco.MjModel, clips: list[dict], policy, meta: dict, device: str = "cpu",
-                 njmax: int = 300, nconmax: int = 64) -> list[dict]:
-    """The same control loop as rollout_mujoco, batched over worlds in MuJoCo Warp (float32). A world that ended
-    (clip over, torso on the floor, unstable) is frozen: its qpos/qvel are written back every control step."""
+                 njmax: int = 300, nconmax: int = 64, keep=(), verbose: bool = False) -> list[dict]:
+    """The same control loop as rollout_mujoco, batched over worlds in MuJoCo Warp (float32), all on the device.
+    A world that ended (clip over, torso on the floor, unstable) is frozen: masks put back the state it ended in
+    before every control step and keep its targets. Per clip: clip_metrics()'s result (errors summed on the device
+    over the measured steps, torque sums/maxima over the applied steps); the clips of `keep` (indices) also get
+    `record` (qpos per step, the 4 substep torques per step: what _trace needs). policy: TorchPolicy, OnnxPolicy or
+    a function of device tensors (see device_policy)."""
     import warp as wp
     import mujoco_warp as mjw
+    dev = resolve_device(device)
+    cuda, wdev = dev.type == "cuda", str(dev)  # "cuda:N" or "cpu": the same name for torch and Warp
+    if cuda:
+        share_cuda_stream(wp, dev)
     m = _copy_with_gains(m, meta)
     N = len(clips); lens = np.array([len(c["joint_pos"]) for c in clips]); Tmax = int(lens.max())
     pad = lambda a: np.concatenate([a, np.repeat(a[-1:], Tmax - len(a), 0)]) if len(a) < Tmax else a  # noqa: E731
-    cmd = np.stack([pad(motion_command(c, meta["ref_vel"])) for c in clips])  # (N, Tmax, 64)
-    q_ref = np.stack([pad(c["joint_pos"]) for c in clips])  # (N, Tmax, 29)
-    q_nom, alpha = np.asarray(meta["default_joint_pos"]), np.asarray(meta["action_scale"])
-    recs = [_new_record(int(n)) for n in lens]
+    f32, f64 = dict(device=dev, dtype=torch.float32), dict(device=dev, dtype=torch.float64)
+    stack = lambda xs, **kw: torch.as_tensor(np.stack([pad(x) for x in xs], 1), **kw)  # noqa: E731 - (Tmax, N, ...)
+    bodies = [0] + eval_body_ids(m)  # the pelvis, then the 9 evaluation bodies (clip body order)
+    cmd = stack([motion_command(c, meta["ref_vel"]) for c in clips], **f32)  # (Tmax, N, 64)
+    ref_jp, ref_jv = stack([c["joint_pos"] for c in clips], **f64), stack([c["joint_vel"] for c in clips], **f64)
+    ref_p = stack([c["body_pos_w"][:, bodies] for c in clips], **f64)  # (Tmax, N, 10, 3)
+    ref_q = stack([c["body_quat_w"][:, bodies] for c in clips], **f64)  # (Tmax, N, 10, 4)
+    q_nom, alpha = torch.as_tensor(meta["default_joint_pos"], **f64), torch.as_tensor(meta["action_scale"], **f64)
+    down = torch.tensor([0.0, 0.0, -1.0], **f64).expand(N, 3)
+    last_step = torch.as_tensor(lens - 1, device=dev)
+    act = device_policy(policy, dev)
     con = Contacts(m)
-    with wp.ScopedDevice(device):
+    is_torso = torch.zeros(m.ngeom, dtype=torch.bool, device=dev); is_torso[torch.as_tensor(con.torso)] = True
+    groups = [torch.arange(29, device=dev), torch.as_tensor(UPPER, device=dev), torch.as_tensor(LOWER, device=dev)]
+    keep = sorted(keep); keep_t = torch.as_tensor(keep, dtype=torch.long, device=dev)
+    rec_qpos = torch.full((Tmax, len(keep), 36), float("nan"), **f32)
+    rec_tau = torch.full((Tmax, len(keep), DECIMATION, 29), float("nan"), **f32)
+    with wp.ScopedDevice(wdev), torch.no_grad():
         mw = mjw.put_model(m)
         mw.opt.warn_overflow = int(mw.opt.warn_overflow) & WARP_SIZE_OVERFLOW  # solver iteration caps are not errors
         dw = mjw.put_data(m, mujoco.MjData(m), nworld=N, nconmax=nconmax, njmax=njmax)
+        T = wp.to_torch
+        qpos, qvel, qacc, ctrl = T(dw.qpos), T(dw.qvel), T(dw.qacc), T(dw.ctrl)  # (N, 36) (N, 35) (N, 35) (N, 29)
+        xpos, xquat = T(dw.xpos), T(dw.xquat)  # (N, 31, 3) (N, 31, 4)
+        con_geom, con_world, con_dist, nacon = T(dw.contact.geom), T(dw.contact.worldid), T(dw.contact.dist), T(dw.nacon)
+        overflow = T(dw.overflow).reshape(-1)[:N] if hasattr(dw, "overflow") else None
         s0 = [reference_state(c, 0) for c in clips]
-        qpos, qvel = np.stack([s[0] for s in s0]), np.stack([s[1] for s in s0])
-        dw.qpos.assign(qpos.astype(np.float32)); dw.qvel.assign(qvel.astype(np.float32))
-        hist = History(N, meta["block_dim"], meta["history"])
-        last_action = np.zeros((N, 29))
-        done = np.zeros(N, bool)
-        ctrl = np.zeros((N, 29))
-        for k in range(Tmax):
-            if k > 0 and done.any():  # freeze the finished worlds
-                qpos[~done], qvel[~done] = dw.qpos.numpy()[~done], dw.qvel.numpy()[~done]
-                dw.qpos.assign(qpos.astype(np.float32)); dw.qvel.assign(qvel.astype(np.float32))
-            mjw.step1(mw, dw)  # kinematics, contacts at state k
-            qpos, qvel = dw.qpos.numpy().astype(np.float64), dw.qvel.numpy().astype(np.float64)
-            xpos, xquat = dw.xpos.numpy()[:, 1:], dw.xquat.numpy()[:, 1:]
-            nacon = int(dw.nacon.numpy()[0])
-            g, wid = dw.contact.geom.numpy()[:nacon], dw.contact.worldid.numpy()[:nacon]
-            dist = dw.contact.dist.numpy()[:nacon]
-            hit = ((((g[:, 0] == con.floor) & np.isin(g[:, 1], con.torso)) |
-                    ((g[:, 1] == con.floor) & np.isin(g[:, 0], con.torso))) & (dist <= 0))
-            fallen = np.zeros(N, bool); fallen[wid[hit]] = True
-            qacc = dw.qacc.numpy()  # C MuJoCo's mjWARN_BADQACC: non-finite or |qacc| > mjMAXVAL (1e10)
-            bad = ~(np.isfinite(qpos).all(1) & (np.abs(qvel) < MAX_QVEL).all(1) & (np.abs(qacc) < 1e10).all(1))
-            over = (dw.overflow.numpy() & WARP_SIZE_OVERFLOW) if hasattr(dw, "overflow") else None
-            for i in np.flatnonzero(~done):
-                r = recs[i]
-                if bad[i]:
-                    r["flag"], r["fail_step"] = "unstable", k; done[i] = True; continue
-                r["qpos"][k], r["qvel"][k], r["xpos"][k], r["xquat"][k] = qpos[i], qvel[i], xpos[i], xquat[i]
-                if fallen[i]:
-                    r["fail_step"] = k; done[i] = True
-                elif k == lens[i] - 1:
-                    done[i] = True
-            if over is not None and np.any(over):
-                for i in np.flatnonzero(over.reshape(-1)[:N]):
-                    if not recs[i]["flag"]:
-                        recs[i]["flag"] = "warp overflow"
-            if done.all():
-                break
-            block = np.concatenate([cmd[:, k], proprioception(qpos, qvel, last_action, q_nom)], 1)
-            if k == 0:
-                hist.reset(block)
-            a = policy(hist.actor_input(block))  # (N, 29)
-            base = q_ref[:, k] if meta["residual"] else q_nom
-            ctrl = np.where(done[:, None], ctrl, base + alpha * a)  # frozen worlds keep their last targets
-            last_action = np.where(done[:, None], last_action, a)
-            dw.ctrl.assign(ctrl.astype(np.float32))
-            mjw.step2(mw, dw)
-            taus = [dw.actuator_force.numpy().copy()]  # .numpy() is a view on CPU
+        qpos.copy_(torch.as_tensor(np.stack([s[0] for s in s0]), **f32))
+        qvel.copy_(torch.as_tensor(np.stack([s[1] for s in s0]), **f32))
+        tau_w = wp.zeros((DECIMATION, N, 29), dtype=wp.float32)
+        tau = T(tau_w)  # (4, N, 29) actuator forces of the 4 substeps after a control step
+
+        def stage1(d):  # kinematics, contacts at state k
+            mjw.step1(mw, d)
+
+        def stage2(d, tau_out):  # the 4 physics substeps after the targets of step k, their actuator forces
+            mjw.step2(mw, d); wp.copy(tau_out[0], d.actuator_force)
             for s in range(1, DECIMATION):
-                mjw.step(mw, dw)
-                taus.append(dw.actuator_force.numpy().copy())
-            taus = np.stack(taus, 1)  # (N, 4, 29)
-            for i in np.flatnonzero(~done):
-                recs[i]["tau"][k] = taus[i]
-    return recs
+                mjw.step(mw, d); wp.copy(tau_out[s], d.actuator_force)
+
+        if cuda:  # load the kernels on a scratch Data (dw keeps its start state), then record both stages as graphs
+            scratch = mjw.put_data(m, mujoco.MjData(m), nworld=N, nconmax=nconmax, njmax=njmax)
+            stage1(scratch); stage2(scratch, wp.zeros_like(tau_w))
+            del scratch
+            step1, step2 = captured(wp, lambda: stage1(dw), wdev), captured(wp, lambda: stage2(dw, tau_w), wdev)
+        else:
+            step1, step2 = (lambda: stage1(dw)), (lambda: stage2(dw, tau_w))
+        torch.cuda.synchronize() if cuda else None  # set-up copies done before the loop
+
+        done = torch.zeros(N, dtype=torch.bool, device=dev)
+        fail_step = torch.full((N,), -1, dtype=torch.long, device=dev)
+        flag = torch.zeros(N, dtype=torch.long, device=dev)  # index into WARP_FLAGS
+        err_sum, n_meas = torch.zeros(N, len(ERROR_METRICS), **f64), torch.zeros(N, dtype=torch.long, device=dev)
+        tau_sum, tau_max = torch.zeros(N, 3, **f64), torch.zeros(N, 3, **f64)  # all, upper, lower
+        tau_bad, n_act = torch.zeros(N, 3, dtype=torch.bool, device=dev), torch.zeros(N, dtype=torch.long, device=dev)
+        frozen_qpos, frozen_qvel = qpos.clone(), qvel.clone()
+        target, last_action = torch.zeros(N, 29, **f64), torch.zeros(N, 29, **f64)
+        H, B = meta["history"], meta["block_dim"]
+        hist = torch.zeros(N, H, B, **f32)  # the H previous blocks, oldest first
+        contact_ids = torch.arange(len(con_geom), device=dev)
+        timer = StepTimer(verbose, cuda)
+        t_loop = time.perf_counter()
+        for k in range(Tmax):
+            qpos.copy_(torch.where(done[:, None], frozen_qpos, qpos))  # frozen worlds: the state they ended in
+            qvel.copy_(torch.where(done[:, None], frozen_qvel, qvel))
+            timer("observation/metrics")
+            step1()
+            timer("physics")
+            qp, qv = qpos.double(), qvel.double()
+            bad = ~(torch.isfinite(qp).all(1) & (qv.abs() < MAX_QVEL).all(1) & (qacc.abs() < 1e10).all(1))
+            new_bad = bad & ~done  # C MuJoCo's mjWARN_BADQACC: non-finite or |qacc| > mjMAXVAL (1e10)
+            fail_step = torch.where(new_bad, k, fail_step); flag = torch.where(new_bad, 1, flag)
+            alive = ~done & ~bad  # state k is measured
+            e = step_errors_t(qp, qv, xpos[:, 1:][:, bodies[1:]].double(), xquat[:, 1:][:, bodies[1:]].double(),
+                              ref_p[k], ref_q[k], ref_jp[k], ref_jv[k])
+            err_sum += torch.where(alive[:, None], e, 0.0); n_meas += alive
+            g0, g1 = con_geom[:, 0].long().clamp(0, m.ngeom - 1), con_geom[:, 1].long().clamp(0, m.ngeom - 1)
+            hit = (contact_ids < nacon[0]) & (con_dist <= 0) & (((g0 == con.floor) & is_torso[g1]) | ((g1 == con.floor) & is_torso[g0]))
+            fallen = torch.zeros(N, dtype=torch.long, device=dev).index_add_(0, con_world.long().clamp(0, N - 1), hit.long()) > 0
+            fail_step = torch.where(alive & fallen, k, fail_step)
+            frozen_qpos.copy_(torch.where(done[:, None], frozen_qpos, qpos)); frozen_qvel.copy_(torch.where(done[:, None], frozen_qvel, qvel))
+            done = done | new_bad | (alive & (fallen | (last_step == k)))
+            if overflow is not None:
+                flag = torch.where(((overflow & WARP_SIZE_OVERFLOW) != 0) & (flag == 0), 2, flag)
+            if keep:
+                rec_qpos[k] = torch.where(alive[keep_t, None], qpos[keep_t], float("nan"))
+            if k == Tmax - 1 or (k % 16 == 15 and bool(done.all())):  # one host sync every 16 steps
+                timer("observation/metrics")
+                break
+            block = torch.cat([cmd[k], proprioception_t(qp, qv, last_action, q_nom, down)], 1)  # (N, B)
+            if k == 0:
+                hist[:] = block[:, None]
+            obs = torch.cat([block, hist.reshape(N, H * B)], 1)
+            if H > 0:  # push b_t for the next step
+                hist = torch.cat([hist[:, 1:], block[:, None]], 1)
+            timer("observation/metrics")
+            a = act(obs).double()  # (N, 29)
+            timer("policy")
+            base = ref_jp[k] if meta["residual"] else q_nom
+            target = torch.where(done[:, None], target, base + alpha * a)  # frozen worlds keep their last targets
+            last_action = torch.where(done[:, None], last_action, a)
+            ctrl.copy_(target)
+            timer("observation/metrics")
+            step2()
+            timer("physics")
+            ta = tau.transpose(0, 1).double().abs()  # (N, 4, 29)
+            applied = ~done  # the targets of step k drove a world that is still running
+            for i, ids in enumerate(groups):
+                t = ta[..., ids]
+                tau_sum[:, i] += torch.where(applied, t.sum((1, 2)), 0.0)
+                tau_max[:, i] = torch.where(applied, torch.maximum(tau_max[:, i], t.amax((1, 2))), tau_max[:, i])
+                tau_bad[:, i] |= applied & ~torch.isfinite(t).all(2).all(1)
+            n_act += applied
+            if keep:
+                rec_tau[k] = torch.where(applied[keep_t, None, None], tau.transpose(0, 1)[keep_t], float("nan"))
+            timer("observation/metrics")
+        steps = k + 1
+        wall = time.perf_counter() - t_loop
+        err, n_meas, fail_step, flag = err_sum.cpu().numpy(), n_meas.cpu().numpy(), fail_step.cpu().numpy(), flag.cpu().numpy()
+        tsum, tmax, tbad, n_act = tau_sum.cpu().numpy(), tau_max.cpu().numpy(), tau_bad.cpu().numpy(), n_act.cpu().numpy()
+        rec_qpos, rec_tau = rec_qpos.cpu().numpy().astype(np.float64), rec_tau.cpu().numpy().astype(np.float64)
+    if verbose:
+        split = ", ".join(f"{p} {1e3 * s / steps:.2f}" for p, s in timer.seconds.items())
+        print(f"[eval] warp: {N} worlds x {steps} control steps on {wdev}: {1e3 * wall / steps:.2f} ms per control step "
+              f"({split} ms), {N * steps / wall:.0f} world-steps/s", flush=True)
+    out = []
+    for i in range(N):  # clip_metrics() from the device sums
+        n, fs, fl = int(lens[i]), int(fail_step[i]), WARP_FLAGS[flag[i]]
+        r = {k: float(err[i, j] / n_meas[i]) if n_meas[i] else float("nan") for j, k in enumerate(ERROR_METRICS)}
+        for j, (g, nj) in enumerate((("all", 29), ("upper", len(UPPER)), ("lower", len(LOWER)))):
+            ok = n_act[i] > 0 and not tbad[i, j]
+            r[f"tau_mean_{g}"] = float(tsum[i, j] / (n_act[i] * DECIMATION * nj)) if ok else float("nan")
+            r[f"tau_max_{g}"] = float(tmax[i, j]) if ok else float("nan")
+        r["success"] = fs < 0 and fl == ""
+        r["completion"] = 1.0 if fs < 0 else fs / max(n - 1, 1)
+        r.update(fail_step=fs, steps=n, seconds=(n - 1) * CONTROL_DT, flag=fl)
+        if i in keep:
+            j = keep.index(i)
+            r["record"] = {"qpos": rec_qpos[:n, j], "tau": rec_tau[:max(n - 1, 0), j], "n": n, "fail_step": fs, "flag": fl}
+        out.append(r)
+    return out
 
 
 def run_warp(policies, units, args, keep: set) -> list[list[dict]]:
@@ -1067,7 +1316,6 @@ def run_warp(policies, units, args, keep: set) -> list[list[dict]]:
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     m = load_model(args.model)
     body_names = [m.body(i).name for i in range(1, 31)]
-    eval_ids = eval_body_ids(m)
     clips = [slice_clip(load_clip(f, body_names), lo, hi, name) for name, f, lo, hi in units]
     modes = wrist_modes(args.wrist_ref, len(policies))
     zeroed = [zero_wrists(m, c) for c in clips] if any(modes) else []
@@ -1083,19 +1331,20 @@ def run_warp(policies, units, args, keep: set) -> list[list[dict]]:
                 res.update(valid=False, flag="torso on the floor at the first frame")
             out.append(res)
         pol = load_policy(kind, path)
-        if isinstance(pol, TorchPolicy) and device.startswith("cuda"):
-            pol.to(device)
         ids = [i for i, r in enumerate(out) if r["valid"]]
         ids.sort(key=lambda i: len(clips_p[i]["joint_pos"]))  # similar lengths share a batch
         for b in range(0, len(ids), args.max_worlds):
             chunk = ids[b:b + args.max_worlds]
+            kept = [j for j, i in enumerate(chunk) if pi == 0 and out[i]["clip"] in keep]
             t0 = time.time()
-            recs = rollout_warp(m, [clips_p[i] for i in chunk], pol, pol.meta, device, args.njmax, args.nconmax)
+            res = rollout_warp(m, [clips_p[i] for i in chunk], pol, pol.meta, device, args.njmax, args.nconmax, kept,
+                               args.verbose)
             wall = time.time() - t0
-            print(f"[eval] warp: policy {pi}, batch of {len(chunk)} worlds x {max(r['n'] for r in recs)} steps in {wall:.0f} s", flush=True)
-            for i, rec in zip(chunk, recs):
-                out[i].update(clip_metrics(rec, clips_p[i], eval_ids), wall=wall / len(chunk))
-                if pi == 0 and out[i]["clip"] in keep:
+            print(f"[eval] warp: policy {pi}, batch of {len(chunk)} worlds x {max(r['steps'] for r in res)} steps in {wall:.0f} s", flush=True)
+            for i, r in zip(chunk, res):
+                rec = r.pop("record", None)
+                out[i].update(r, wall=wall / len(chunk))
+                if rec is not None:
                     out[i]["trace"] = _trace(rec, clips_p[i])
         per_policy.append(out)
     return per_policy
