@@ -1011,51 +1011,35 @@ def share_cuda_stream(wp, dev: torch.device):
     torch.cuda.set_stream(torch.cuda.ExternalStream(stream.cuda_stream, device=dev))
 
 
-def captured(wp, fn, device: str):
-    """fn() recorded once as a CUDA graph (its kernels must be loaded: run it once before), replayed by the returned
-    function; Model/Data arrays must then be written in place. GC off while recording (a destructor in a graph
-    corrupts it)."""
-    import gc
-    gc.disable()
-    try:
-        with wp.ScopedCapture(device=device) as cap:
-            fn()
-    finally:
-        gc.enable()
-    return lambda: wp.capture_launch(cap.graph)
+class Graphed:
+    """fn() run as it is the first time (that loads its kernels); on GPU it is then recorded once as a CUDA graph
+    (GC off while recording: a destructor in a graph corrupts it) and every later call replays the graph, so the
+    arrays it touches must keep their memory (write them in place)."""
 
+    def __init__(self, wp, fn, device: str, cuda: bool):
+        self.wp, self.fn, self.device, self.cuda, self.graph = wp, fn, device, cuda, None
 
-# the numpy quaternion helpers above in torch (the same formulas), for the device rollout
-def quat_mul_t(a, b):
-    aw, ax, ay, az = a.unbind(-1); bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
-
-
-def quat_conj_t(q):
-    return torch.cat([q[..., :1], -q[..., 1:]], -1)
-
-
-def quat_rotate_t(q, v):
-    w, u = q[..., :1], q[..., 1:]
-    t = 2 * torch.cross(u, v, dim=-1)
-    return v + w * t + torch.cross(u, t, dim=-1)
+    def __call__(self):
+        if self.graph is not None:
+            self.wp.capture_launch(self.graph)
+            return
+        self.fn()
+        if self.cuda:
+            import gc
+            gc.disable()
+            try:
+                with self.wp.ScopedCapture(device=self.device) as cap:
+                    self.fn()
+            finally:
+                gc.enable()
+            self.graph = cap.graph
 
 
 def quat_rotate_inv_t(q, v):
-    return quat_rotate_t(quat_conj_t(q), v)
-
-
-def yaw_quat_t(q):
-    w, x, y, z = q.unbind(-1)
-    yaw = torch.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    zero = torch.zeros_like(yaw)
-    return torch.stack([torch.cos(yaw / 2), zero, zero, torch.sin(yaw / 2)], -1)
-
-
-def quat_angle_t(a, b):
-    r = quat_mul_t(quat_conj_t(a), b)
-    return 2 * torch.atan2(r[..., 1:].norm(dim=-1), r[..., 0].abs())
+    """quat_rotate_inv in torch (the same formula): R(q)^T v."""
+    w, u = q[..., :1], -q[..., 1:]
+    t = 2 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
 
 
 def proprioception_t(qpos, qvel, last_action, q_nom, down):
@@ -1064,16 +1048,170 @@ def proprioception_t(qpos, qvel, last_action, q_nom, down):
     return torch.cat([qvel[:, 3:6], grav, qpos[:, 7:] - q_nom, qvel[:, 6:], last_action], 1).float()
 
 
-def step_errors_t(qpos, qvel, xpos, xquat, ref_p, ref_q, ref_jp, ref_jv):
-    """step_errors() of one control step for all worlds (float64): (N, 6) in ERROR_METRICS order. xpos, xquat: the
-    robot's 9 evaluation bodies (N, 9, 3|4); ref_p, ref_q: the reference pelvis, then the 9 bodies (N, 10, 3|4)."""
-    q_yaw = yaw_quat_t(quat_mul_t(qpos[:, 3:7], quat_conj_t(ref_q[:, 0])))[:, None].expand(-1, 9, 4)
-    anchor = torch.cat([qpos[:, None, :2], ref_p[:, :1, 2:3]], -1)  # (N, 1, 3)
-    b_rp = quat_rotate_t(q_yaw, ref_p[:, 1:] - ref_p[:, :1]) + anchor
-    b_rq = quat_mul_t(q_yaw, ref_q[:, 1:])
-    return torch.stack([(qpos[:, :3] - ref_p[:, 0]).norm(dim=-1), quat_angle_t(ref_q[:, 0], qpos[:, 3:7]),
-                        (xpos - b_rp).norm(dim=-1).mean(-1), quat_angle_t(b_rq, xquat).mean(-1),
-                        (qpos[:, 7:] - ref_jp).norm(dim=-1), (qvel[:, 6:] - ref_jv).norm(dim=-1)], 1)
+_KERNELS: dict = {}
+wp = None  # warp, imported by warp_kernels() (--sim warp only)
+
+
+def warp_kernels():
+    """The per-world bookkeeping of rollout_warp as Warp kernels (float64 metrics, the formulas of step_errors and
+    clip_metrics), so that on GPU it is captured in the same CUDA graphs as the physics. Built once, on first use
+    (Warp is imported only for --sim warp)."""
+    import types
+    if _KERNELS:
+        return types.SimpleNamespace(**_KERNELS)
+    global wp  # the kernels' annotations are strings (postponed), resolved in this module's globals
+    import warp as wp
+
+    @wp.func
+    def qmul(a: wp.vec4d, b: wp.vec4d) -> wp.vec4d:  # (w, x, y, z), as quat_mul
+        return wp.vec4d(a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3], a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+                     a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1], a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0])
+
+    @wp.func
+    def qconj(q: wp.vec4d) -> wp.vec4d:
+        return wp.vec4d(q[0], -q[1], -q[2], -q[3])
+
+    @wp.func
+    def qrotate(q: wp.vec4d, v: wp.vec3d) -> wp.vec3d:  # as quat_rotate
+        u = wp.vec3d(q[1], q[2], q[3])
+        t = wp.float64(2.0) * wp.cross(u, v)
+        return v + q[0] * t + wp.cross(u, t)
+
+    @wp.func
+    def qangle(a: wp.vec4d, b: wp.vec4d) -> wp.float64:  # as quat_angle: rotation angle of a^-1 b
+        r = qmul(wp.vec4d(a[0], -a[1], -a[2], -a[3]), b)
+        return wp.float64(2.0) * wp.atan2(wp.sqrt(r[1] * r[1] + r[2] * r[2] + r[3] * r[3]), wp.abs(r[0]))
+
+    @wp.func
+    def qyaw(q: wp.vec4d) -> wp.vec4d:  # as yaw_quat
+        yaw = wp.atan2(wp.float64(2.0) * (q[0] * q[3] + q[1] * q[2]), wp.float64(1.0) - wp.float64(2.0) * (q[2] * q[2] + q[3] * q[3]))
+        return wp.vec4d(wp.cos(yaw / wp.float64(2.0)), wp.float64(0.0), wp.float64(0.0), wp.sin(yaw / wp.float64(2.0)))
+
+    @wp.func
+    def d3(v: wp.vec3) -> wp.vec3d:
+        return wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
+
+    @wp.kernel
+    def freeze_ended(done: wp.array(dtype=int), frozen_qpos: wp.array2d(dtype=float), frozen_qvel: wp.array2d(dtype=float),
+                     qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float)):
+        """Worlds that ended get back the state they ended in (before every control step)."""
+        i = wp.tid()
+        if done[i] != 0:
+            for j in range(qpos.shape[1]):
+                qpos[i, j] = frozen_qpos[i, j]
+            for j in range(qvel.shape[1]):
+                qvel[i, j] = frozen_qvel[i, j]
+
+    @wp.kernel
+    def torso_floor(nacon: wp.array(dtype=int), geom: wp.array(dtype=wp.vec2i), worldid: wp.array(dtype=int),
+                    dist: wp.array(dtype=float), floor: int, is_torso: wp.array(dtype=int), fallen: wp.array(dtype=int)):
+        """Contacts.torso_floor for every world: a torso_link geom touching the floor (dist <= 0)."""
+        c = wp.tid()
+        if c < nacon[0] and dist[c] <= 0.0:
+            g0 = geom[c][0]
+            g1 = geom[c][1]
+            if (g0 == floor and is_torso[g1] != 0) or (g1 == floor and is_torso[g0] != 0):
+                fallen[worldid[c]] = 1
+
+    @wp.kernel
+    def measure_step(step: wp.array(dtype=int), last_step: wp.array(dtype=int), qpos: wp.array2d(dtype=float),
+                     qvel: wp.array2d(dtype=float), qacc: wp.array2d(dtype=float), xpos: wp.array2d(dtype=wp.vec3),
+                     xquat: wp.array2d(dtype=wp.quat), body: wp.array(dtype=int), ref_p: wp.array3d(dtype=wp.vec3d),
+                     ref_q: wp.array3d(dtype=wp.vec4d), ref_jp: wp.array3d(dtype=wp.float64), ref_jv: wp.array3d(dtype=wp.float64),
+                     fallen: wp.array(dtype=int), overflow: wp.array(dtype=int), overflow_mask: int, max_qvel: float,
+                     done: wp.array(dtype=int), fail_step: wp.array(dtype=int), flag: wp.array(dtype=int),
+                     err_sum: wp.array2d(dtype=wp.float64), n_meas: wp.array(dtype=int), frozen_qpos: wp.array2d(dtype=float),
+                     frozen_qvel: wp.array2d(dtype=float), keep_slot: wp.array(dtype=int), rec_qpos: wp.array3d(dtype=float)):
+        """State k of world i (after step1): unstable?, the 6 errors of step_errors summed, torso on the floor?, ended?
+        ref_p/ref_q[k, i]: the reference pelvis, then the evaluation bodies; body: their ids in xpos."""
+        i = wp.tid()
+        k = step[0]
+        if done[i] == 0:
+            ok = int(1)  # C MuJoCo's mjWARN_BADQACC: non-finite or |qacc| > mjMAXVAL (1e10); |qvel| < MAX_QVEL
+            for j in range(qpos.shape[1]):
+                if not wp.isfinite(qpos[i, j]):
+                    ok = 0
+            for j in range(qvel.shape[1]):
+                if not (wp.abs(qvel[i, j]) < max_qvel and wp.abs(qacc[i, j]) < 1.0e10):
+                    ok = 0
+            for j in range(qpos.shape[1]):
+                frozen_qpos[i, j] = qpos[i, j]
+            for j in range(qvel.shape[1]):
+                frozen_qvel[i, j] = qvel[i, j]
+            if ok == 0:
+                flag[i] = 1  # WARP_FLAGS
+                fail_step[i] = k
+                done[i] = 1
+            else:
+                pq = wp.vec4d(wp.float64(qpos[i, 3]), wp.float64(qpos[i, 4]), wp.float64(qpos[i, 5]), wp.float64(qpos[i, 6]))
+                rp0 = ref_p[k, i, 0]
+                rq0 = ref_q[k, i, 0]
+                q_yaw = qyaw(qmul(pq, qconj(rq0)))
+                anchor = wp.vec3d(wp.float64(qpos[i, 0]), wp.float64(qpos[i, 1]), rp0[2])
+                e_bp = wp.float64(0.0)
+                e_bR = wp.float64(0.0)
+                nb = body.shape[0]
+                for b in range(nb):
+                    xq = xquat[i, body[b]]
+                    e_bp += wp.length(d3(xpos[i, body[b]]) - (qrotate(q_yaw, ref_p[k, i, b + 1] - rp0) + anchor))
+                    e_bR += qangle(qmul(q_yaw, ref_q[k, i, b + 1]), wp.vec4d(wp.float64(xq[0]), wp.float64(xq[1]), wp.float64(xq[2]), wp.float64(xq[3])))
+                e_q = wp.float64(0.0)
+                e_qd = wp.float64(0.0)
+                for j in range(ref_jp.shape[2]):
+                    dq = wp.float64(qpos[i, 7 + j]) - ref_jp[k, i, j]
+                    dqd = wp.float64(qvel[i, 6 + j]) - ref_jv[k, i, j]
+                    e_q += dq * dq
+                    e_qd += dqd * dqd
+                err_sum[i, 0] += wp.length(wp.vec3d(wp.float64(qpos[i, 0]), wp.float64(qpos[i, 1]), wp.float64(qpos[i, 2])) - rp0)
+                err_sum[i, 1] += qangle(rq0, pq)
+                err_sum[i, 2] += e_bp / wp.float64(nb)
+                err_sum[i, 3] += e_bR / wp.float64(nb)
+                err_sum[i, 4] += wp.sqrt(e_q)
+                err_sum[i, 5] += wp.sqrt(e_qd)
+                n_meas[i] += 1
+                if keep_slot[i] >= 0:
+                    for j in range(qpos.shape[1]):
+                        rec_qpos[k, keep_slot[i], j] = qpos[i, j]
+                if fallen[i] != 0:
+                    fail_step[i] = k
+                if fallen[i] != 0 or k == last_step[i]:
+                    done[i] = 1
+        if (overflow[i] & overflow_mask) != 0 and flag[i] == 0:
+            flag[i] = 2  # WARP_FLAGS
+
+    @wp.kernel
+    def torque_stats(step: wp.array(dtype=int), tau: wp.array3d(dtype=float), done: wp.array(dtype=int), n_lower: int,
+                     tau_sum: wp.array2d(dtype=wp.float64), tau_max: wp.array2d(dtype=wp.float64), tau_bad: wp.array2d(dtype=int),
+                     n_act: wp.array(dtype=int), keep_slot: wp.array(dtype=int), rec_tau: wp.array4d(dtype=float)):
+        """|actuator_force| of the 4 substeps after step k (tau: (4, N, 29)) of a world still running: sums, maxima and
+        a non-finite flag for all joints (0), upper body (1: joints >= n_lower) and lower body (2)."""
+        i = wp.tid()
+        if done[i] == 0:
+            n_act[i] += 1
+            for s in range(tau.shape[0]):
+                for j in range(tau.shape[2]):
+                    t = tau[s, i, j]
+                    a = wp.abs(wp.float64(t))
+                    g = int(2)
+                    if j >= n_lower:
+                        g = 1
+                    if not wp.isfinite(t):
+                        tau_bad[i, 0] = 1
+                        tau_bad[i, g] = 1
+                    tau_sum[i, 0] += a
+                    tau_sum[i, g] += a
+                    tau_max[i, 0] = wp.max(tau_max[i, 0], a)
+                    tau_max[i, g] = wp.max(tau_max[i, g], a)
+                    if keep_slot[i] >= 0:
+                        rec_tau[step[0], keep_slot[i], s, j] = t
+
+    @wp.kernel
+    def next_step(step: wp.array(dtype=int)):
+        step[0] += 1
+
+    _KERNELS.update(freeze_ended=freeze_ended, torso_floor=torso_floor, measure_step=measure_step,
+                    torque_stats=torque_stats, next_step=next_step)
+    return types.SimpleNamespace(**_KERNELS)
 
 
 def onnx_actor(policy: "OnnxPolicy"):
@@ -1153,13 +1291,15 @@ class StepTimer:
 def rollout_warp(m: mujoco.MjModel, clips: list[dict], policy, meta: dict, device: str = "cpu",
                  njmax: int = 300, nconmax: int = 64, keep=(), verbose: bool = False) -> list[dict]:
     """The same control loop as rollout_mujoco, batched over worlds in MuJoCo Warp (float32), all on the device.
-    A world that ended (clip over, torso on the floor, unstable) is frozen: masks put back the state it ended in
-    before every control step and keep its targets. Per clip: clip_metrics()'s result (errors summed on the device
-    over the measured steps, torque sums/maxima over the applied steps); the clips of `keep` (indices) also get
-    `record` (qpos per step, the 4 substep torques per step: what _trace needs). policy: TorchPolicy, OnnxPolicy or
-    a function of device tensors (see device_policy)."""
+    A world that ended (clip over, torso on the floor, unstable) is frozen: it gets back the state it ended in before
+    every control step and keeps its targets. Per control step: stage 1 (freeze, mj_step1, failure tests, errors
+    summed: warp_kernels), observation and policy (torch), stage 2 (4 substeps, torque statistics); on GPU each
+    stage is one CUDA graph. Per clip: clip_metrics()'s result from the device sums; the clips of `keep` (indices)
+    also get `record` (qpos per step, the 4 substep torques per step: what _trace needs). policy: TorchPolicy,
+    OnnxPolicy or a function of device tensors (see device_policy)."""
     import warp as wp
     import mujoco_warp as mjw
+    K = warp_kernels()
     dev = resolve_device(device)
     cuda, wdev = dev.type == "cuda", str(dev)  # "cuda:N" or "cpu": the same name for torch and Warp
     if cuda:
@@ -1168,6 +1308,7 @@ def rollout_warp(m: mujoco.MjModel, clips: list[dict], policy, meta: dict, devic
     N = len(clips); lens = np.array([len(c["joint_pos"]) for c in clips]); Tmax = int(lens.max())
     pad = lambda a: np.concatenate([a, np.repeat(a[-1:], Tmax - len(a), 0)]) if len(a) < Tmax else a  # noqa: E731
     f32, f64 = dict(device=dev, dtype=torch.float32), dict(device=dev, dtype=torch.float64)
+    i32 = dict(device=dev, dtype=torch.int32)
     stack = lambda xs, **kw: torch.as_tensor(np.stack([pad(x) for x in xs], 1), **kw)  # noqa: E731 - (Tmax, N, ...)
     bodies = [0] + eval_body_ids(m)  # the pelvis, then the 9 evaluation bodies (clip body order)
     cmd = stack([motion_command(c, meta["ref_vel"]) for c in clips], **f32)  # (Tmax, N, 64)
@@ -1176,118 +1317,91 @@ def rollout_warp(m: mujoco.MjModel, clips: list[dict], policy, meta: dict, devic
     ref_q = stack([c["body_quat_w"][:, bodies] for c in clips], **f64)  # (Tmax, N, 10, 4)
     q_nom, alpha = torch.as_tensor(meta["default_joint_pos"], **f64), torch.as_tensor(meta["action_scale"], **f64)
     down = torch.tensor([0.0, 0.0, -1.0], **f64).expand(N, 3)
-    last_step = torch.as_tensor(lens - 1, device=dev)
     act = device_policy(policy, dev)
     con = Contacts(m)
-    is_torso = torch.zeros(m.ngeom, dtype=torch.bool, device=dev); is_torso[torch.as_tensor(con.torso)] = True
-    groups = [torch.arange(29, device=dev), torch.as_tensor(UPPER, device=dev), torch.as_tensor(LOWER, device=dev)]
-    keep = sorted(keep); keep_t = torch.as_tensor(keep, dtype=torch.long, device=dev)
-    rec_qpos = torch.full((Tmax, len(keep), 36), float("nan"), **f32)
-    rec_tau = torch.full((Tmax, len(keep), DECIMATION, 29), float("nan"), **f32)
+    is_torso = torch.zeros(m.ngeom, **i32); is_torso[torch.as_tensor(con.torso, device=dev)] = 1
+    keep = sorted(keep)
+    keep_slot = torch.full((N,), -1, **i32); keep_slot[torch.as_tensor(keep, dtype=torch.long, device=dev)] = torch.arange(len(keep), **i32)
+    # per-world results, summed on the device (read back once): done, fail_step, flag (WARP_FLAGS), errors, torques
+    done, fail_step, flag = torch.zeros(N, **i32), torch.full((N,), -1, **i32), torch.zeros(N, **i32)
+    err_sum, n_meas = torch.zeros(N, len(ERROR_METRICS), **f64), torch.zeros(N, **i32)
+    tau_sum, tau_max, tau_bad = torch.zeros(N, 3, **f64), torch.zeros(N, 3, **f64), torch.zeros(N, 3, **i32)
+    n_act, fallen, step = torch.zeros(N, **i32), torch.zeros(N, **i32), torch.zeros(1, **i32)
+    rec_qpos = torch.full((Tmax, max(len(keep), 1), 36), float("nan"), **f32)
+    rec_tau = torch.full((Tmax, max(len(keep), 1), DECIMATION, 29), float("nan"), **f32)
+    W = wp.from_torch
     with wp.ScopedDevice(wdev), torch.no_grad():
         mw = mjw.put_model(m)
         mw.opt.warn_overflow = int(mw.opt.warn_overflow) & WARP_SIZE_OVERFLOW  # solver iteration caps are not errors
         dw = mjw.put_data(m, mujoco.MjData(m), nworld=N, nconmax=nconmax, njmax=njmax)
-        T = wp.to_torch
-        qpos, qvel, qacc, ctrl = T(dw.qpos), T(dw.qvel), T(dw.qacc), T(dw.ctrl)  # (N, 36) (N, 35) (N, 35) (N, 29)
-        xpos, xquat = T(dw.xpos), T(dw.xquat)  # (N, 31, 3) (N, 31, 4)
-        con_geom, con_world, con_dist, nacon = T(dw.contact.geom), T(dw.contact.worldid), T(dw.contact.dist), T(dw.nacon)
-        overflow = T(dw.overflow).reshape(-1)[:N] if hasattr(dw, "overflow") else None
+        qpos, qvel, ctrl = wp.to_torch(dw.qpos), wp.to_torch(dw.qvel), wp.to_torch(dw.ctrl)  # (N, 36) (N, 35) (N, 29)
         s0 = [reference_state(c, 0) for c in clips]
         qpos.copy_(torch.as_tensor(np.stack([s[0] for s in s0]), **f32))
         qvel.copy_(torch.as_tensor(np.stack([s[1] for s in s0]), **f32))
-        tau_w = wp.zeros((DECIMATION, N, 29), dtype=wp.float32)
-        tau = T(tau_w)  # (4, N, 29) actuator forces of the 4 substeps after a control step
+        frozen_qpos, frozen_qvel = qpos.clone(), qvel.clone()
+        overflow = dw.overflow if hasattr(dw, "overflow") else wp.zeros(N, dtype=int)
+        tau = torch.zeros(DECIMATION, N, 29, **f32)  # actuator forces of the 4 substeps after a control step
+        tau_w = [W(tau[s]) for s in range(DECIMATION)]
+        step_w, fallen_w = W(step), W(fallen)  # the control step k on the device (graphs read it there)
+        stage1_args = [step_w, W(torch.as_tensor(lens - 1, **i32)), dw.qpos, dw.qvel, dw.qacc, dw.xpos, dw.xquat,
+                       W(torch.as_tensor(bodies[1:], **i32) + 1), W(ref_p, dtype=wp.vec3d), W(ref_q, dtype=wp.vec4d),
+                       W(ref_jp), W(ref_jv), fallen_w, overflow, WARP_SIZE_OVERFLOW, MAX_QVEL, W(done),
+                       W(fail_step), W(flag), W(err_sum), W(n_meas), W(frozen_qpos), W(frozen_qvel), W(keep_slot),
+                       W(rec_qpos)]
+        torso_args = [dw.nacon, dw.contact.geom, dw.contact.worldid, dw.contact.dist, con.floor, W(is_torso), fallen_w]
+        torque_args = [step_w, W(tau), W(done), len(LOWER), W(tau_sum), W(tau_max), W(tau_bad), W(n_act), W(keep_slot),
+                       W(rec_tau)]
+        freeze_args = [W(done), W(frozen_qpos), W(frozen_qvel), dw.qpos, dw.qvel]
 
-        def stage1(d):  # kinematics, contacts at state k
+        def stage1(d):  # state k: frozen worlds put back, kinematics and contacts, failure tests, errors
+            wp.launch(K.freeze_ended, N, inputs=freeze_args)
             mjw.step1(mw, d)
+            fallen_w.zero_()
+            wp.launch(K.torso_floor, len(d.contact.dist), inputs=torso_args)
+            wp.launch(K.measure_step, N, inputs=stage1_args)
 
-        def stage2(d, tau_out):  # the 4 physics substeps after the targets of step k, their actuator forces
+        def stage2(d, tau_out):  # the 4 physics substeps after the targets of step k, torque statistics, k += 1
             mjw.step2(mw, d); wp.copy(tau_out[0], d.actuator_force)
             for s in range(1, DECIMATION):
                 mjw.step(mw, d); wp.copy(tau_out[s], d.actuator_force)
+            wp.launch(K.torque_stats, N, inputs=torque_args)
+            wp.launch(K.next_step, 1, inputs=[step_w])
 
-        if cuda:  # load the kernels on a scratch Data (dw keeps its start state), then record both stages as graphs
-            scratch = mjw.put_data(m, mujoco.MjData(m), nworld=N, nconmax=nconmax, njmax=njmax)
-            stage1(scratch); stage2(scratch, wp.zeros_like(tau_w))
-            del scratch
-            step1, step2 = captured(wp, lambda: stage1(dw), wdev), captured(wp, lambda: stage2(dw, tau_w), wdev)
-        else:
-            step1, step2 = (lambda: stage1(dw)), (lambda: stage2(dw, tau_w))
-        torch.cuda.synchronize() if cuda else None  # set-up copies done before the loop
+        step1, step2 = Graphed(wp, lambda: stage1(dw), wdev, cuda), Graphed(wp, lambda: stage2(dw, tau_w), wdev, cuda)
 
-        done = torch.zeros(N, dtype=torch.bool, device=dev)
-        fail_step = torch.full((N,), -1, dtype=torch.long, device=dev)
-        flag = torch.zeros(N, dtype=torch.long, device=dev)  # index into WARP_FLAGS
-        err_sum, n_meas = torch.zeros(N, len(ERROR_METRICS), **f64), torch.zeros(N, dtype=torch.long, device=dev)
-        tau_sum, tau_max = torch.zeros(N, 3, **f64), torch.zeros(N, 3, **f64)  # all, upper, lower
-        tau_bad, n_act = torch.zeros(N, 3, dtype=torch.bool, device=dev), torch.zeros(N, dtype=torch.long, device=dev)
-        frozen_qpos, frozen_qvel = qpos.clone(), qvel.clone()
         target, last_action = torch.zeros(N, 29, **f64), torch.zeros(N, 29, **f64)
         H, B = meta["history"], meta["block_dim"]
         hist = torch.zeros(N, H, B, **f32)  # the H previous blocks, oldest first
-        contact_ids = torch.arange(len(con_geom), device=dev)
         timer = StepTimer(verbose, cuda)
         t_loop = time.perf_counter()
         for k in range(Tmax):
-            qpos.copy_(torch.where(done[:, None], frozen_qpos, qpos))  # frozen worlds: the state they ended in
-            qvel.copy_(torch.where(done[:, None], frozen_qvel, qvel))
-            timer("observation/metrics")
             step1()
             timer("physics")
-            qp, qv = qpos.double(), qvel.double()
-            bad = ~(torch.isfinite(qp).all(1) & (qv.abs() < MAX_QVEL).all(1) & (qacc.abs() < 1e10).all(1))
-            new_bad = bad & ~done  # C MuJoCo's mjWARN_BADQACC: non-finite or |qacc| > mjMAXVAL (1e10)
-            fail_step = torch.where(new_bad, k, fail_step); flag = torch.where(new_bad, 1, flag)
-            alive = ~done & ~bad  # state k is measured
-            e = step_errors_t(qp, qv, xpos[:, 1:][:, bodies[1:]].double(), xquat[:, 1:][:, bodies[1:]].double(),
-                              ref_p[k], ref_q[k], ref_jp[k], ref_jv[k])
-            err_sum += torch.where(alive[:, None], e, 0.0); n_meas += alive
-            g0, g1 = con_geom[:, 0].long().clamp(0, m.ngeom - 1), con_geom[:, 1].long().clamp(0, m.ngeom - 1)
-            hit = (contact_ids < nacon[0]) & (con_dist <= 0) & (((g0 == con.floor) & is_torso[g1]) | ((g1 == con.floor) & is_torso[g0]))
-            fallen = torch.zeros(N, dtype=torch.long, device=dev).index_add_(0, con_world.long().clamp(0, N - 1), hit.long()) > 0
-            fail_step = torch.where(alive & fallen, k, fail_step)
-            frozen_qpos.copy_(torch.where(done[:, None], frozen_qpos, qpos)); frozen_qvel.copy_(torch.where(done[:, None], frozen_qvel, qvel))
-            done = done | new_bad | (alive & (fallen | (last_step == k)))
-            if overflow is not None:
-                flag = torch.where(((overflow & WARP_SIZE_OVERFLOW) != 0) & (flag == 0), 2, flag)
-            if keep:
-                rec_qpos[k] = torch.where(alive[keep_t, None], qpos[keep_t], float("nan"))
-            if k == Tmax - 1 or (k % 16 == 15 and bool(done.all())):  # one host sync every 16 steps
-                timer("observation/metrics")
+            if k == Tmax - 1 or (k % 16 == 15 and bool((done != 0).all())):  # one host sync every 16 steps
                 break
-            block = torch.cat([cmd[k], proprioception_t(qp, qv, last_action, q_nom, down)], 1)  # (N, B)
+            frozen = (done != 0)[:, None]
+            block = torch.cat([cmd[k], proprioception_t(qpos.double(), qvel.double(), last_action, q_nom, down)], 1)
             if k == 0:
                 hist[:] = block[:, None]
-            obs = torch.cat([block, hist.reshape(N, H * B)], 1)
+            obs = torch.cat([block, hist.reshape(N, H * B)], 1)  # (N, B (1 + H))
             if H > 0:  # push b_t for the next step
                 hist = torch.cat([hist[:, 1:], block[:, None]], 1)
             timer("observation/metrics")
             a = act(obs).double()  # (N, 29)
             timer("policy")
             base = ref_jp[k] if meta["residual"] else q_nom
-            target = torch.where(done[:, None], target, base + alpha * a)  # frozen worlds keep their last targets
-            last_action = torch.where(done[:, None], last_action, a)
+            target = torch.where(frozen, target, base + alpha * a)  # frozen worlds keep their last targets
+            last_action = torch.where(frozen, last_action, a)
             ctrl.copy_(target)
             timer("observation/metrics")
             step2()
             timer("physics")
-            ta = tau.transpose(0, 1).double().abs()  # (N, 4, 29)
-            applied = ~done  # the targets of step k drove a world that is still running
-            for i, ids in enumerate(groups):
-                t = ta[..., ids]
-                tau_sum[:, i] += torch.where(applied, t.sum((1, 2)), 0.0)
-                tau_max[:, i] = torch.where(applied, torch.maximum(tau_max[:, i], t.amax((1, 2))), tau_max[:, i])
-                tau_bad[:, i] |= applied & ~torch.isfinite(t).all(2).all(1)
-            n_act += applied
-            if keep:
-                rec_tau[k] = torch.where(applied[keep_t, None, None], tau.transpose(0, 1)[keep_t], float("nan"))
-            timer("observation/metrics")
         steps = k + 1
         wall = time.perf_counter() - t_loop
-        err, n_meas, fail_step, flag = err_sum.cpu().numpy(), n_meas.cpu().numpy(), fail_step.cpu().numpy(), flag.cpu().numpy()
-        tsum, tmax, tbad, n_act = tau_sum.cpu().numpy(), tau_max.cpu().numpy(), tau_bad.cpu().numpy(), n_act.cpu().numpy()
-        rec_qpos, rec_tau = rec_qpos.cpu().numpy().astype(np.float64), rec_tau.cpu().numpy().astype(np.float64)
+        host = lambda t: t.cpu().numpy()  # noqa: E731 - the one read-back
+        err, n_meas, fail_step, flag = host(err_sum), host(n_meas), host(fail_step), host(flag)
+        tsum, tmax, tbad, n_act = host(tau_sum), host(tau_max), host(tau_bad), host(n_act)
+        rec_qpos, rec_tau = host(rec_qpos).astype(np.float64), host(rec_tau).astype(np.float64)
     if verbose:
         split = ", ".join(f"{p} {1e3 * s / steps:.2f}" for p, s in timer.seconds.items())
         print(f"[eval] warp: {N} worlds x {steps} control steps on {wdev}: {1e3 * wall / steps:.2f} ms per control step "
