@@ -1277,7 +1277,11 @@ class StepTimer:
     """--verbose: wall seconds per phase of the control step, the device synchronized at each phase's end."""
 
     def __init__(self, on: bool, cuda: bool):
-        self.on, self.cuda, self.seconds, self.last = on, cuda, {}, time.perf_counter()
+        self.on, self.cuda = on, cuda
+        self.restart()
+
+    def restart(self):
+        self.seconds, self.last = {}, time.perf_counter()
 
     def __call__(self, phase: str):
         if self.on:
@@ -1396,13 +1400,15 @@ def rollout_warp(m: mujoco.MjModel, clips: list[dict], policy, meta: dict, devic
             timer("observation/metrics")
             step2()
             timer("physics")
-        steps = k + 1
+            if k == 0:  # time the steady state: the first step loads the kernels and records the graphs
+                timer.restart(); t_loop = time.perf_counter()
+        steps = k  # timed steps (the first one left out)
         wall = time.perf_counter() - t_loop
         host = lambda t: t.cpu().numpy()  # noqa: E731 - the one read-back
         err, n_meas, fail_step, flag = host(err_sum), host(n_meas), host(fail_step), host(flag)
         tsum, tmax, tbad, n_act = host(tau_sum), host(tau_max), host(tau_bad), host(n_act)
         rec_qpos, rec_tau = host(rec_qpos).astype(np.float64), host(rec_tau).astype(np.float64)
-    if verbose:
+    if verbose and steps > 0:
         split = ", ".join(f"{p} {1e3 * s / steps:.2f}" for p, s in timer.seconds.items())
         print(f"[eval] warp: {N} worlds x {steps} control steps on {wdev}: {1e3 * wall / steps:.2f} ms per control step "
               f"({split} ms), {N * steps / wall:.0f} world-steps/s", flush=True)

@@ -79,6 +79,96 @@ def test_onnx_runs_as_the_torch_actor(tmp_path, ref_vel, history):
     np.testing.assert_allclose(host(torch.from_numpy(x)).numpy(), act(torch.from_numpy(x)).numpy(), rtol=1e-4, atol=1e-5)
 
 
+def test_cuda_helpers_are_the_trainers(monkeypatch):
+    """resolve_device / share_cuda_stream are yahmp_ppo.py's (tests/test_device.py mocks their GPU calls)."""
+    import inspect
+    import yahmp_ppo
+    for name in ("resolve_device", "share_cuda_stream"):
+        assert inspect.getsource(getattr(E, name)) == inspect.getsource(getattr(yahmp_ppo, name))
+    assert E.resolve_device("cuda") == torch.device("cuda", 0)
+
+
+def test_graphed_records_once_then_replays():
+    """The GPU branch of Graphed with a mocked Warp: an eager first call, one recording (indexed device, GC back on),
+    then only replays."""
+    import gc
+    log, state = [], {}
+
+    class ScopedCapture:
+        def __init__(self, device):
+            state["device"], state["gc_during"] = device, gc.isenabled()
+
+        def __enter__(self):
+            state["recording"] = []
+            return self
+
+        def __exit__(self, *exc):
+            self.graph = state.pop("recording")
+
+    fake_wp = type("wp", (), {"ScopedCapture": ScopedCapture, "capture_launch": staticmethod(lambda g: log.extend(g))})
+    fn = lambda: state["recording"].append("stage") if "recording" in state else log.append("stage")  # noqa: E731
+    g = E.Graphed(fake_wp, fn, "cuda:0", cuda=True)
+    for _ in range(3):
+        g()
+    assert log == ["stage"] * 3 and g.graph == ["stage"]
+    assert state["device"] == "cuda:0" and state["gc_during"] is False and gc.isenabled()
+    log.clear()
+    cpu = E.Graphed(fake_wp, fn, "cpu", cuda=False)
+    cpu(); cpu()
+    assert log == ["stage"] * 2 and cpu.graph is None
+
+
+def test_rollout_replays_recorded_stages_exactly(tmp_path, monkeypatch):
+    """The two stages as recorded graphs: a mocked capture records the Warp/MuJoCo Warp calls of a stage (with their
+    arguments) instead of running them, and a launch replays them, as a CUDA graph does. The results equal the
+    plain run: nothing a stage does depends on Python state that changes between control steps."""
+    import mujoco_warp as mjw
+    wp.config.quiet = True
+    m = E.load_model()
+    clips = [make_clip(m, T=20), make_clip(m, T=14, amp=0.6, seed=4)]
+    pol = E.TorchPolicy(save_ckpt(tmp_path / "p.pt", nominal_meta(), seed=5))
+    plain = E.rollout_warp(m, clips, pol, pol.meta, "cpu", keep=[1])
+    state = {"graphs": 0, "launches": 0}
+
+    def recorded(fn):
+        def call(*a, **kw):
+            if "recording" in state:
+                state["recording"].append((fn, a, kw))
+            else:
+                return fn(*a, **kw)
+        return call
+
+    class ScopedCapture:
+        def __init__(self, device):
+            assert device == "cpu"
+
+        def __enter__(self):
+            state["recording"] = []
+            return self
+
+        def __exit__(self, *exc):
+            self.graph = state.pop("recording"); state["graphs"] += 1
+
+    def capture_launch(graph):
+        state["launches"] += 1
+        for fn, a, kw in graph:
+            fn(*a, **kw)
+
+    for mod, name in ((wp, "launch"), (wp, "copy"), (wp.array, "zero_"), (mjw, "step1"), (mjw, "step2"), (mjw, "step")):
+        monkeypatch.setattr(mod, name, recorded(getattr(mod, name)))
+    monkeypatch.setattr(wp, "ScopedCapture", ScopedCapture)
+    monkeypatch.setattr(wp, "capture_launch", capture_launch)
+    graphed = E.Graphed
+    monkeypatch.setattr(E, "Graphed", lambda wp_, fn, device, cuda: graphed(wp_, fn, device, True))
+    replayed = E.rollout_warp(m, clips, pol, pol.meta, "cpu", keep=[1])
+    assert state["graphs"] == 2 and state["launches"] > 20
+    for a, b in zip(plain, replayed):
+        rec_a, rec_b = a.pop("record", None), b.pop("record", None)
+        assert a.keys() == b.keys() and all(a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]) for k in a), (a, b)  # NaN == NaN
+        if rec_a is not None:
+            np.testing.assert_array_equal(rec_a["qpos"], rec_b["qpos"]); np.testing.assert_array_equal(rec_a["tau"], rec_b["tau"])
+
+
 def test_released_onnx_runs_as_the_torch_actor(shared_dir):
     pytest.importorskip("onnxruntime")
     path = shared_dir / "policies" / "g1_yahmp.onnx"
