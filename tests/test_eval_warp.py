@@ -7,7 +7,7 @@ import pytest
 import torch
 
 import yahmp_eval as E
-from test_eval import make_clip, nominal_meta, save_ckpt
+from test_eval import make_clip, nominal_meta, save_ckpt, save_clip
 
 wp = pytest.importorskip("warp")
 pytest.importorskip("mujoco_warp")
@@ -27,6 +27,27 @@ def test_warp_agrees_with_mujoco_on_a_short_clip(tmp_path):
         for k in E.METRICS:
             assert a[k] == pytest.approx(b[k], rel=2e-2, abs=2e-3), (k, a[k], b[k])
         np.testing.assert_allclose(a["record"]["qpos"], rm["qpos"], atol=2e-3)
+
+
+def test_main_sim_warp_end_to_end(tmp_path, capsys):
+    """yahmp_eval.py --sim warp --verbose: the time split is printed, the kept clip's trace figure is drawn, and the
+    per-clip results agree with --sim mujoco."""
+    wp.config.quiet = True
+    m = E.load_model()
+    clips = tmp_path / "clips"; clips.mkdir()
+    save_clip(m, clips / "a.npz", make_clip(m, T=20))
+    save_clip(m, clips / "b.npz", make_clip(m, T=14, seed=1))
+    ck = save_ckpt(tmp_path / "p.pt", nominal_meta(), seed=5)
+    common = dict(ckpt=[str(ck)], motions=str(clips), trace_clip="a", box_points=5)
+    s = E.main(E.Args(sim="warp", device="cpu", verbose=True, out=str(tmp_path / "w"), **common))
+    out = capsys.readouterr().out
+    assert "ms per control step (physics" in out and "policy" in out and "world-steps/s" in out
+    assert (tmp_path / "w" / "trace_a_right_ankle_pitch_joint.png").exists()
+    ref = E.main(E.Args(sim="mujoco", num_procs=1, no_plots=True, out=str(tmp_path / "m"), **common))
+    a, b = s["results"]["p"], ref["results"]["p"]
+    assert a["valid"] == b["valid"] == 2 and a["successes"] == b["successes"]
+    for k in E.METRICS:
+        assert a["all"][k]["mean"] == pytest.approx(b["all"][k]["mean"], rel=2e-2, abs=2e-3), k
 
 
 @pytest.mark.parametrize("case", ["tracking", "falling"])
