@@ -86,7 +86,7 @@ class Args:
     nconmax: int = 64
     """--sim warp: contacts per world (pooled)"""
     verbose: bool = False
-    """--sim warp: print the time per control step split into policy, physics and observation/metrics (synchronizes the device at each phase), worlds and steps/s"""
+    """--sim warp: also split the time per control step into physics (with the metric kernels), observation and targets, and policy (synchronizes the device at each phase)"""
     box_points: int = 50
     """box plots: at most this many random clips drawn as translucent points"""
     seed: int = 0
@@ -1215,7 +1215,7 @@ def warp_kernels():
 
 
 def onnx_actor(policy: "OnnxPolicy"):
-    """The ONNX graph as the SPEC Actor with its weights (normalizer Sub/Div, encoder Conv/Conv/Gemm, MLP Gemms and
+    """The ONNX graph as this script's Actor with its weights (normalizer Sub/Div, encoder Conv/Conv/Gemm, MLP Gemms and
     LayerNorm, as in the released policy and yahmp_ppo.py --export-onnx), checked against onnxruntime on random
     inputs; None if the graph has another shape or the actions differ."""
     import onnx
@@ -1380,38 +1380,39 @@ def rollout_warp(m: mujoco.MjModel, clips: list[dict], policy, meta: dict, devic
         t_loop = time.perf_counter()
         for k in range(Tmax):
             step1()
-            timer("physics")
+            timer("physics and metric kernels")
             if k == Tmax - 1 or (k % 16 == 15 and bool((done != 0).all())):  # one host sync every 16 steps
                 break
             frozen = (done != 0)[:, None]
-            block = torch.cat([cmd[k], proprioception_t(qpos.double(), qvel.double(), last_action, q_nom, down)], 1)
+            block = torch.cat([cmd[k], proprioception_t(qpos.double(), qvel.double(), last_action, q_nom, down)], 1)  # eqs. 1-3
             if k == 0:
                 hist[:] = block[:, None]
             obs = torch.cat([block, hist.reshape(N, H * B)], 1)  # (N, B (1 + H))
             if H > 0:  # push b_t for the next step
                 hist = torch.cat([hist[:, 1:], block[:, None]], 1)
-            timer("observation/metrics")
+            timer("observation and targets")
             a = act(obs).double()  # (N, 29)
             timer("policy")
-            base = ref_jp[k] if meta["residual"] else q_nom
+            base = ref_jp[k] if meta["residual"] else q_nom  # q_target = base + alpha a (eqs. 4-6)
             target = torch.where(frozen, target, base + alpha * a)  # frozen worlds keep their last targets
             last_action = torch.where(frozen, last_action, a)
             ctrl.copy_(target)
-            timer("observation/metrics")
+            timer("observation and targets")
             step2()
-            timer("physics")
+            timer("physics and metric kernels")
             if k == 0:  # time the steady state: the first step loads the kernels and records the graphs
                 timer.restart(); t_loop = time.perf_counter()
         steps = k  # timed steps (the first one left out)
-        wall = time.perf_counter() - t_loop
-        host = lambda t: t.cpu().numpy()  # noqa: E731 - the one read-back
+        host = lambda t: t.cpu().numpy()  # noqa: E731 - the one read-back (waits for the device)
         err, n_meas, fail_step, flag = host(err_sum), host(n_meas), host(fail_step), host(flag)
         tsum, tmax, tbad, n_act = host(tau_sum), host(tau_max), host(tau_bad), host(n_act)
         rec_qpos, rec_tau = host(rec_qpos).astype(np.float64), host(rec_tau).astype(np.float64)
-    if verbose and steps > 0:
+        wall = time.perf_counter() - t_loop
+    if steps > 0:
         split = ", ".join(f"{p} {1e3 * s / steps:.2f}" for p, s in timer.seconds.items())
-        print(f"[eval] warp: {N} worlds x {steps} control steps on {wdev}: {1e3 * wall / steps:.2f} ms per control step "
-              f"({split} ms), {N * steps / wall:.0f} world-steps/s", flush=True)
+        print(f"[eval] warp: {N} worlds x {steps} control steps on {wdev}: {1e3 * wall / steps:.2f} ms per control step, "
+              f"{N * steps / wall:.0f} world-steps/s" + (f" (synchronized at each phase: {split} ms)" if verbose else ""),
+              flush=True)
     out = []
     for i in range(N):  # clip_metrics() from the device sums
         n, fs, fl = int(lens[i]), int(fail_step[i]), WARP_FLAGS[flag[i]]

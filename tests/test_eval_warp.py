@@ -41,7 +41,7 @@ def test_main_sim_warp_end_to_end(tmp_path, capsys):
     common = dict(ckpt=[str(ck)], motions=str(clips), trace_clip="a", box_points=5)
     s = E.main(E.Args(sim="warp", device="cpu", verbose=True, out=str(tmp_path / "w"), **common))
     out = capsys.readouterr().out
-    assert "ms per control step (physics" in out and "policy" in out and "world-steps/s" in out
+    assert "ms per control step" in out and "world-steps/s" in out and "policy" in out and "physics" in out
     assert (tmp_path / "w" / "trace_a_right_ankle_pitch_joint.png").exists()
     ref = E.main(E.Args(sim="mujoco", num_procs=1, no_plots=True, out=str(tmp_path / "m"), **common))
     a, b = s["results"]["p"], ref["results"]["p"]
