@@ -146,7 +146,7 @@ def test_rollout_replays_recorded_stages_exactly(tmp_path, monkeypatch):
     import mujoco_warp as mjw
     wp.config.quiet = True
     m = E.load_model()
-    clips = [make_clip(m, T=20), make_clip(m, T=14, amp=0.6, seed=4)]
+    clips = [make_clip(m, T=12), make_clip(m, T=9, seed=4)]
     pol = E.TorchPolicy(save_ckpt(tmp_path / "p.pt", nominal_meta(), seed=5))
     plain = E.rollout_warp(m, clips, pol, pol.meta, "cpu", keep=[1])
     state = {"graphs": 0, "launches": 0}
@@ -182,7 +182,7 @@ def test_rollout_replays_recorded_stages_exactly(tmp_path, monkeypatch):
     graphed = E.Graphed
     monkeypatch.setattr(E, "Graphed", lambda wp_, fn, device, cuda: graphed(wp_, fn, device, True))
     replayed = E.rollout_warp(m, clips, pol, pol.meta, "cpu", keep=[1])
-    assert state["graphs"] == 2 and state["launches"] > 20
+    assert state["graphs"] == 2 and state["launches"] == 2 * 11 - 1  # steps 1..11 (stage 2 of the last step not run)
     for a, b in zip(plain, replayed):
         rec_a, rec_b = a.pop("record", None), b.pop("record", None)
         assert a.keys() == b.keys() and all(a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]) for k in a), (a, b)  # NaN == NaN
