@@ -50,28 +50,37 @@ def test_main_sim_warp_end_to_end(tmp_path, capsys):
         assert a["all"][k]["mean"] == pytest.approx(b["all"][k]["mean"], rel=2e-2, abs=2e-3), k
 
 
-@pytest.mark.parametrize("case", ["tracking", "falling"])
+@pytest.mark.parametrize("case", ["tracking", "falling", "unstable", "overflow"])
 def test_device_rollout_equals_the_host_rollout(tmp_path, case):
     """The same physics in the same order: per-clip metrics, fail step, flag and the kept records agree with the
-    former implementation to float32 round-off (the robot tracks 3 clips of 3 lengths, or collapses limp)."""
+    former implementation to float32 round-off: the robot tracks 3 clips of 3 lengths, collapses limp, starts with a
+    diverged velocity (unstable at step 0: no measured step, NaN metrics) or runs out of constraint rows."""
     wp.config.quiet = True
     m = E.load_model()
-    if case == "tracking":
-        clips, meta = [make_clip(m, T=30), make_clip(m, T=12, seed=1), make_clip(m, T=21, seed=2)], nominal_meta()
-    else:  # no actuation: the robots fall at different steps; the frozen ones must not move
+    clips, meta, njmax = [make_clip(m, T=30), make_clip(m, T=12, seed=1), make_clip(m, T=21, seed=2)], nominal_meta(), 300
+    if case == "falling":  # no actuation: the robots fall at different steps; the frozen ones must not move
         clips, meta = [make_clip(m, T=70, amp=0.5), make_clip(m, T=60, seed=3)], nominal_meta(kp=[0.0] * 29, kd=[0.0] * 29)
+    elif case == "unstable":
+        clips[0]["joint_vel"] = clips[0]["joint_vel"].copy(); clips[0]["joint_vel"][0, 3] = 2e3  # |qvel| > MAX_QVEL
+    elif case == "overflow":
+        njmax = 8  # fewer constraint rows than the feet's contacts need: every world is flagged
     pol = E.TorchPolicy(save_ckpt(tmp_path / "p.pt", meta, seed=5))
-    recs = old_rollout_warp(m, clips, pol, pol.meta, "cpu")
-    res = E.rollout_warp(m, clips, pol, pol.meta, "cpu", keep=[1])
+    recs = old_rollout_warp(m, clips, pol, pol.meta, "cpu", njmax=njmax)
+    res = E.rollout_warp(m, clips, pol, pol.meta, "cpu", njmax=njmax, keep=[1])
     ids = E.eval_body_ids(m)
     for i, (clip, rec, new) in enumerate(zip(clips, recs, res)):
         ref = E.clip_metrics(rec, clip, ids)
         for k in ("success", "completion", "fail_step", "steps", "seconds", "flag"):
             assert new[k] == ref[k], (i, k, new[k], ref[k])
         for k in E.METRICS:
-            assert new[k] == pytest.approx(ref[k], rel=1e-5, abs=1e-6), (i, k, new[k], ref[k])
+            assert new[k] == pytest.approx(ref[k], rel=1e-5, abs=1e-6, nan_ok=True), (i, k, new[k], ref[k])
     if case == "falling":
         assert all(0 < r["fail_step"] < r["steps"] - 1 for r in res)
+    if case == "unstable":
+        assert res[0]["flag"] == "unstable" and res[0]["fail_step"] == 0 and np.isnan(res[0]["e_q"])
+        assert res[1]["flag"] == "" and res[1]["success"]
+    if case == "overflow":
+        assert all(r["flag"] == "warp overflow" and not r["success"] for r in res)
     kept = res[1]["record"]
     np.testing.assert_allclose(kept["qpos"], recs[1]["qpos"], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(kept["tau"], recs[1]["tau"], rtol=1e-4, atol=1e-4)
@@ -79,7 +88,7 @@ def test_device_rollout_equals_the_host_rollout(tmp_path, case):
 
 
 @pytest.mark.parametrize("ref_vel,history", [(True, 10), (False, 4), (True, 0)])
-def test_onnx_runs_as_the_torch_actor(tmp_path, ref_vel, history):
+def test_onnx_runs_as_the_torch_actor(tmp_path, monkeypatch, ref_vel, history):
     """yahmp_ppo.py --export-onnx of a checkpoint becomes the same Actor on the device (no onnxruntime per step)."""
     pytest.importorskip("onnxruntime")
     import yahmp_ppo
@@ -92,11 +101,8 @@ def test_onnx_runs_as_the_torch_actor(tmp_path, ref_vel, history):
     act = E.device_policy(onnx_pol, torch.device("cpu"))
     x = np.random.default_rng(1).normal(size=(5, meta["obs_dim"])).astype(np.float32)
     np.testing.assert_allclose(act(torch.from_numpy(x)).numpy(), E.TorchPolicy(str(ckpt))(x), rtol=1e-4, atol=1e-5)
-    E_onnx_actor, E.onnx_actor = E.onnx_actor, lambda p: None  # another graph: onnxruntime on the host
-    try:
-        host = E.device_policy(onnx_pol, torch.device("cpu"))
-    finally:
-        E.onnx_actor = E_onnx_actor
+    monkeypatch.setattr(E, "onnx_actor", lambda p: None)  # another graph: onnxruntime on the host
+    host = E.device_policy(onnx_pol, torch.device("cpu"))
     np.testing.assert_allclose(host(torch.from_numpy(x)).numpy(), act(torch.from_numpy(x)).numpy(), rtol=1e-4, atol=1e-5)
 
 
