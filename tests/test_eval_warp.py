@@ -1,6 +1,7 @@
 """--sim warp on the device: the rollout agrees with --sim mujoco on a short clip and, metric for metric, with the
-former host-side implementation (kept below as the reference); the ONNX policy runs as the equivalent torch Actor
-(Warp on CPU, a few worlds; first compile ~25 s, cached)."""
+former host-side implementation (kept below as the reference); its GPU branch (CUDA graphs of the two stages) is
+replayed with a mocked capture; the ONNX policy runs as the equivalent torch Actor (Warp on CPU, a few worlds;
+first compile ~25 s, cached)."""
 import mujoco
 import numpy as np
 import pytest
@@ -106,7 +107,7 @@ def test_onnx_runs_as_the_torch_actor(tmp_path, monkeypatch, ref_vel, history):
     np.testing.assert_allclose(host(torch.from_numpy(x)).numpy(), act(torch.from_numpy(x)).numpy(), rtol=1e-4, atol=1e-5)
 
 
-def test_cuda_helpers_are_the_trainers(monkeypatch):
+def test_cuda_helpers_are_the_trainers():
     """resolve_device / share_cuda_stream are yahmp_ppo.py's (tests/test_device.py mocks their GPU calls)."""
     import inspect
     import yahmp_ppo
@@ -209,6 +210,7 @@ def test_released_onnx_runs_as_the_torch_actor(shared_dir):
         np.testing.assert_allclose(actor(torch.from_numpy(x)).numpy(), pol(x), rtol=1e-4, atol=1e-4)
 
 
+# ------------------------------------------------------------------------------------------------ the reference
 def old_rollout_warp(m, clips: list[dict], policy, meta: dict, device: str = "cpu",
                  njmax: int = 300, nconmax: int = 64) -> list[dict]:
     """yahmp_eval.rollout_warp before the loop moved to the device (host copies every control step), kept verbatim
