@@ -89,6 +89,8 @@ class Args:
     """--sim warp: constraint rows per world (hard limit; overflow is reported)"""
     nconmax: int = 64
     """--sim warp: contacts per world (pooled)"""
+    verbose: bool = False
+    """--sim warp: also split the time per control step into physics (with the metric kernels), observation and targets, and policy (synchronizes the device at each phase)"""
     box_points: int = 50
     """box plots: at most this many random clips drawn as translucent points"""
     seed: int = 0
@@ -504,7 +506,7 @@ class OnnxPolicy:
 
     def __init__(self, path: str):
         import onnxruntime as ort
-        self.meta = onnx_meta(path)
+        self.path, self.meta = path, onnx_meta(path)
         check_meta(self.meta, path)
         so = ort.SessionOptions(); so.intra_op_num_threads = 1; so.inter_op_num_threads = 1
         self.sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
@@ -791,7 +793,7 @@ def clip_metrics(rec: dict, clip: dict, eval_ids: list[int]) -> dict:
         out[f"tau_max_{g}"] = float(np.max(t)) if t.size and np.all(np.isfinite(t)) else float("nan")
     total = max(rec["n"] - 1, 1)
     out["success"] = bool(rec["fail_step"] < 0 and rec["flag"] == "")
-    out["completion"] = 1.0 if out["success"] else rec["fail_step"] / total
+    out["completion"] = 1.0 if rec["fail_step"] < 0 else rec["fail_step"] / total  # a flagged full run is complete
     out["fail_step"] = int(rec["fail_step"])
     out["steps"] = int(rec["n"])
     out["seconds"] = (rec["n"] - 1) * CONTROL_DT
@@ -1137,87 +1139,457 @@ def write_trace_plot(out: Path, trace: dict, clip: str, joint: str, policy: str)
 
 
 # ----------------------------------------------------------------------------------------------------------
-# --sim warp: all clips in parallel, one world per clip, padded to the longest, finished worlds frozen
+# --sim warp: all clips in parallel, one world per clip, padded to the longest, finished worlds frozen. The control
+# loop runs on the device (torch views of the Warp arrays, no per-step host copy): reference tensors stacked once,
+# observation and history, the policy, the failure tests and the metric sums; results are read back once per batch.
 # ----------------------------------------------------------------------------------------------------------
 WARP_SIZE_OVERFLOW = 1 | 2 | 4 | 8 | 16 | 128  # NEFC, NJMAX_NNZ, BROADPHASE, NARROWPHASE, CCD, NVMAX: rows/contacts dropped
+WARP_FLAGS = ["", "unstable", "warp overflow"]  # rollout_warp's per-world flag codes
+
+
+def resolve_device(spec: str) -> torch.device:
+    """The device with its index: "cuda" -> cuda:0 (torch.cuda.set_device, streams and Warp need one), "cuda:N"
+    and "cpu" kept."""
+    try:
+        dev = torch.device(spec)
+    except RuntimeError as e:
+        raise SystemExit(f"error: --device {spec!r} is not a device ({e})") from None
+    if dev.type not in ("cuda", "cpu"):
+        raise SystemExit(f"error: --device {spec!r}: only cuda, cuda:N and cpu are supported")
+    return torch.device("cuda", 0) if dev.type == "cuda" and dev.index is None else dev
+
+
+def share_cuda_stream(wp, dev: torch.device):
+    """One CUDA stream for torch and Warp, so torch ops and Warp kernels (and the captured physics graph) are
+    ordered without host syncs: torch's current stream becomes Warp's stream of `dev` (indexed)."""
+    torch.cuda.set_device(dev)
+    stream = wp.get_stream(str(dev))
+    torch.cuda.set_stream(torch.cuda.ExternalStream(stream.cuda_stream, device=dev))
+
+
+class Graphed:
+    """fn() run as it is the first time (that loads its kernels); on GPU it is then recorded once as a CUDA graph
+    (GC off while recording: a destructor in a graph corrupts it) and every later call replays the graph, so the
+    arrays it touches must keep their memory (write them in place)."""
+
+    def __init__(self, wp, fn, device: str, cuda: bool):
+        self.wp, self.fn, self.device, self.cuda, self.graph = wp, fn, device, cuda, None
+
+    def __call__(self):
+        if self.graph is not None:
+            self.wp.capture_launch(self.graph)
+            return
+        self.fn()
+        if self.cuda:
+            import gc
+            gc.disable()
+            try:
+                with self.wp.ScopedCapture(device=self.device) as cap:
+                    self.fn()
+            finally:
+                gc.enable()
+            self.graph = cap.graph
+
+
+def quat_rotate_inv_t(q, v):
+    """quat_rotate_inv in torch (the same formula): R(q)^T v."""
+    w, u = q[..., :1], -q[..., 1:]
+    t = 2 * torch.cross(u, v, dim=-1)
+    return v + w * t + torch.cross(u, t, dim=-1)
+
+
+def proprioception_t(qpos, qvel, last_action, q_nom, down):
+    """proprioception() for all worlds on the device (float64 in, float32 out); down = [0, 0, -1] per world."""
+    grav = quat_rotate_inv_t(qpos[:, 3:7], down)
+    return torch.cat([qvel[:, 3:6], grav, qpos[:, 7:] - q_nom, qvel[:, 6:], last_action], 1).float()
+
+
+_KERNELS: dict = {}
+wp = None  # warp, imported by warp_kernels() (--sim warp only)
+
+
+def warp_kernels():
+    """The per-world bookkeeping of rollout_warp as Warp kernels (float64 metrics, the formulas of step_errors and
+    clip_metrics), so that on GPU it is captured in the same CUDA graphs as the physics. Built once, on first use
+    (Warp is imported only for --sim warp)."""
+    import types
+    if _KERNELS:
+        return types.SimpleNamespace(**_KERNELS)
+    global wp  # the kernels' annotations are strings (postponed), resolved in this module's globals
+    import warp as wp
+
+    @wp.func
+    def qmul(a: wp.vec4d, b: wp.vec4d) -> wp.vec4d:  # (w, x, y, z), as quat_mul
+        return wp.vec4d(a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3], a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+                     a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1], a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0])
+
+    @wp.func
+    def qconj(q: wp.vec4d) -> wp.vec4d:
+        return wp.vec4d(q[0], -q[1], -q[2], -q[3])
+
+    @wp.func
+    def qrotate(q: wp.vec4d, v: wp.vec3d) -> wp.vec3d:  # as quat_rotate
+        u = wp.vec3d(q[1], q[2], q[3])
+        t = wp.float64(2.0) * wp.cross(u, v)
+        return v + q[0] * t + wp.cross(u, t)
+
+    @wp.func
+    def qangle(a: wp.vec4d, b: wp.vec4d) -> wp.float64:  # as quat_angle: rotation angle of a^-1 b
+        r = qmul(wp.vec4d(a[0], -a[1], -a[2], -a[3]), b)
+        return wp.float64(2.0) * wp.atan2(wp.sqrt(r[1] * r[1] + r[2] * r[2] + r[3] * r[3]), wp.abs(r[0]))
+
+    @wp.func
+    def qyaw(q: wp.vec4d) -> wp.vec4d:  # as yaw_quat
+        yaw = wp.atan2(wp.float64(2.0) * (q[0] * q[3] + q[1] * q[2]), wp.float64(1.0) - wp.float64(2.0) * (q[2] * q[2] + q[3] * q[3]))
+        return wp.vec4d(wp.cos(yaw / wp.float64(2.0)), wp.float64(0.0), wp.float64(0.0), wp.sin(yaw / wp.float64(2.0)))
+
+    @wp.func
+    def d3(v: wp.vec3) -> wp.vec3d:
+        return wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
+
+    @wp.kernel
+    def freeze_ended(done: wp.array(dtype=int), frozen_qpos: wp.array2d(dtype=float), frozen_qvel: wp.array2d(dtype=float),
+                     qpos: wp.array2d(dtype=float), qvel: wp.array2d(dtype=float)):
+        """Worlds that ended get back the state they ended in (before every control step)."""
+        i = wp.tid()
+        if done[i] != 0:
+            for j in range(qpos.shape[1]):
+                qpos[i, j] = frozen_qpos[i, j]
+            for j in range(qvel.shape[1]):
+                qvel[i, j] = frozen_qvel[i, j]
+
+    @wp.kernel
+    def torso_floor(nacon: wp.array(dtype=int), geom: wp.array(dtype=wp.vec2i), worldid: wp.array(dtype=int),
+                    dist: wp.array(dtype=float), floor: int, is_torso: wp.array(dtype=int), fallen: wp.array(dtype=int)):
+        """Contacts.torso_floor for every world: a torso_link geom touching the floor (dist <= 0)."""
+        c = wp.tid()
+        if c < nacon[0] and dist[c] <= 0.0:
+            g0 = geom[c][0]
+            g1 = geom[c][1]
+            if (g0 == floor and is_torso[g1] != 0) or (g1 == floor and is_torso[g0] != 0):
+                fallen[worldid[c]] = 1
+
+    @wp.kernel
+    def measure_step(step: wp.array(dtype=int), last_step: wp.array(dtype=int), qpos: wp.array2d(dtype=float),
+                     qvel: wp.array2d(dtype=float), qacc: wp.array2d(dtype=float), xpos: wp.array2d(dtype=wp.vec3),
+                     xquat: wp.array2d(dtype=wp.quat), body: wp.array(dtype=int), ref_p: wp.array3d(dtype=wp.vec3d),
+                     ref_q: wp.array3d(dtype=wp.vec4d), ref_jp: wp.array3d(dtype=wp.float64), ref_jv: wp.array3d(dtype=wp.float64),
+                     fallen: wp.array(dtype=int), overflow: wp.array(dtype=int), overflow_mask: int, max_qvel: float,
+                     done: wp.array(dtype=int), fail_step: wp.array(dtype=int), flag: wp.array(dtype=int),
+                     err_sum: wp.array2d(dtype=wp.float64), n_meas: wp.array(dtype=int), frozen_qpos: wp.array2d(dtype=float),
+                     frozen_qvel: wp.array2d(dtype=float), keep_slot: wp.array(dtype=int), rec_qpos: wp.array3d(dtype=float)):
+        """State k of world i (after step1): unstable?, the 6 errors of step_errors summed, torso on the floor?, ended?
+        ref_p/ref_q[k, i]: the reference pelvis, then the evaluation bodies; body: their ids in xpos."""
+        i = wp.tid()
+        k = step[0]
+        if done[i] == 0:
+            ok = int(1)  # C MuJoCo's mjWARN_BADQACC: non-finite or |qacc| > mjMAXVAL (1e10); |qvel| < MAX_QVEL
+            for j in range(qpos.shape[1]):
+                if not wp.isfinite(qpos[i, j]):
+                    ok = 0
+            for j in range(qvel.shape[1]):
+                if not (wp.abs(qvel[i, j]) < max_qvel and wp.abs(qacc[i, j]) < 1.0e10):
+                    ok = 0
+            for j in range(qpos.shape[1]):
+                frozen_qpos[i, j] = qpos[i, j]
+            for j in range(qvel.shape[1]):
+                frozen_qvel[i, j] = qvel[i, j]
+            if ok == 0:
+                flag[i] = 1  # WARP_FLAGS
+                fail_step[i] = k
+                done[i] = 1
+            else:
+                pq = wp.vec4d(wp.float64(qpos[i, 3]), wp.float64(qpos[i, 4]), wp.float64(qpos[i, 5]), wp.float64(qpos[i, 6]))
+                rp0 = ref_p[k, i, 0]
+                rq0 = ref_q[k, i, 0]
+                q_yaw = qyaw(qmul(pq, qconj(rq0)))
+                anchor = wp.vec3d(wp.float64(qpos[i, 0]), wp.float64(qpos[i, 1]), rp0[2])
+                e_bp = wp.float64(0.0)
+                e_bR = wp.float64(0.0)
+                nb = body.shape[0]
+                for b in range(nb):
+                    xq = xquat[i, body[b]]
+                    e_bp += wp.length(d3(xpos[i, body[b]]) - (qrotate(q_yaw, ref_p[k, i, b + 1] - rp0) + anchor))
+                    e_bR += qangle(qmul(q_yaw, ref_q[k, i, b + 1]), wp.vec4d(wp.float64(xq[0]), wp.float64(xq[1]), wp.float64(xq[2]), wp.float64(xq[3])))
+                e_q = wp.float64(0.0)
+                e_qd = wp.float64(0.0)
+                for j in range(ref_jp.shape[2]):
+                    dq = wp.float64(qpos[i, 7 + j]) - ref_jp[k, i, j]
+                    dqd = wp.float64(qvel[i, 6 + j]) - ref_jv[k, i, j]
+                    e_q += dq * dq
+                    e_qd += dqd * dqd
+                err_sum[i, 0] += wp.length(wp.vec3d(wp.float64(qpos[i, 0]), wp.float64(qpos[i, 1]), wp.float64(qpos[i, 2])) - rp0)
+                err_sum[i, 1] += qangle(rq0, pq)
+                err_sum[i, 2] += e_bp / wp.float64(nb)
+                err_sum[i, 3] += e_bR / wp.float64(nb)
+                err_sum[i, 4] += wp.sqrt(e_q)
+                err_sum[i, 5] += wp.sqrt(e_qd)
+                n_meas[i] += 1
+                if keep_slot[i] >= 0:
+                    for j in range(qpos.shape[1]):
+                        rec_qpos[k, keep_slot[i], j] = qpos[i, j]
+                if fallen[i] != 0:
+                    fail_step[i] = k
+                if fallen[i] != 0 or k == last_step[i]:
+                    done[i] = 1
+        if (overflow[i] & overflow_mask) != 0 and flag[i] == 0:
+            flag[i] = 2  # WARP_FLAGS
+
+    @wp.kernel
+    def torque_stats(step: wp.array(dtype=int), tau: wp.array3d(dtype=float), done: wp.array(dtype=int), n_lower: int,
+                     tau_sum: wp.array2d(dtype=wp.float64), tau_max: wp.array2d(dtype=wp.float64), tau_bad: wp.array2d(dtype=int),
+                     n_act: wp.array(dtype=int), keep_slot: wp.array(dtype=int), rec_tau: wp.array4d(dtype=float)):
+        """|actuator_force| of the 4 substeps after step k (tau: (4, N, 29)) of a world still running: sums, maxima and
+        a non-finite flag for all joints (0), upper body (1: joints >= n_lower) and lower body (2)."""
+        i = wp.tid()
+        if done[i] == 0:
+            n_act[i] += 1
+            for s in range(tau.shape[0]):
+                for j in range(tau.shape[2]):
+                    t = tau[s, i, j]
+                    a = wp.abs(wp.float64(t))
+                    g = int(2)
+                    if j >= n_lower:
+                        g = 1
+                    if not wp.isfinite(t):
+                        tau_bad[i, 0] = 1
+                        tau_bad[i, g] = 1
+                    tau_sum[i, 0] += a
+                    tau_sum[i, g] += a
+                    tau_max[i, 0] = wp.max(tau_max[i, 0], a)
+                    tau_max[i, g] = wp.max(tau_max[i, g], a)
+                    if keep_slot[i] >= 0:
+                        rec_tau[step[0], keep_slot[i], s, j] = t
+
+    @wp.kernel
+    def next_step(step: wp.array(dtype=int)):
+        step[0] += 1
+
+    _KERNELS.update(freeze_ended=freeze_ended, torso_floor=torso_floor, measure_step=measure_step,
+                    torque_stats=torque_stats, next_step=next_step)
+    return types.SimpleNamespace(**_KERNELS)
+
+
+def onnx_actor(policy: "OnnxPolicy"):
+    """The ONNX graph as this script's Actor with its weights (normalizer Sub/Div, encoder Conv/Conv/Gemm, MLP Gemms and
+    LayerNorm, as in the released policy and yahmp_ppo.py --export-onnx), checked against onnxruntime on random
+    inputs; None if the graph has another shape or the actions differ."""
+    import onnx
+    from onnx import numpy_helper
+    meta = policy.meta
+    try:
+        g = onnx.load(policy.path).graph
+        init = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+        nodes = list(g.node)
+        sub = next(n for n in nodes if n.op_type == "Sub" and n.input[0] == g.input[0].name)
+        div = next(n for n in nodes if n.op_type == "Div" and n.input[0] == sub.output[0])
+        mean, denom = init[sub.input[1]].reshape(-1), init[div.input[1]].reshape(-1)  # denom = std + 1e-2
+        layers = [n for n in nodes if n.op_type in ("Conv", "Gemm", "LayerNormalization")]
+        names = (["encoder.net.0", "encoder.net.2", "encoder.net.5"] if meta["history"] > 0 else []) + [
+            "mlp.0", "mlp.2", "mlp.4", "mlp.6", "mlp.7", "mlp.9"]
+        if len(layers) != len(names):
+            return None
+        actor = Actor(meta["block_dim"], meta["history"])
+        sd = {"normalizer.mean": mean, "normalizer.var": (denom - 1e-2) ** 2, "normalizer.count": np.array(1.0),
+              "log_std": np.zeros(29)}
+        for n, name in zip(layers, names):
+            attrs = {a.name: onnx.helper.get_attribute_value(a) for a in n.attribute}
+            w = init[n.input[1]]
+            if n.op_type == "Gemm":
+                if attrs.get("alpha", 1.0) != 1.0 or attrs.get("beta", 1.0) != 1.0 or attrs.get("transA", 0):
+                    return None
+                w = w if attrs.get("transB", 0) else w.T
+            sd[name + ".weight"], sd[name + ".bias"] = w, init[n.input[2]]
+        actor.load_state_dict({k: torch.as_tensor(np.array(v, np.float64 if k.endswith("count") else np.float32))
+                               for k, v in sd.items()})
+    except (StopIteration, KeyError, IndexError, RuntimeError, ValueError):
+        return None
+    actor.eval()
+    x = (mean + denom * np.random.default_rng(0).normal(size=(4, len(mean)))).astype(np.float32)
+    with torch.no_grad():
+        a = actor(torch.from_numpy(x)).numpy()
+    b = policy(x)
+    return actor if np.allclose(a, b, rtol=1e-4, atol=1e-4 * (1 + np.abs(b).max())) else None
+
+
+def device_policy(policy, dev: torch.device):
+    """The policy as a function on the device, (N, obs_dim) float32 -> (N, 29) float32 actions: a checkpoint's Actor,
+    or an ONNX policy with the Actor's graph (onnx_actor), moved to the device; any other ONNX runs in onnxruntime
+    on the host (one copy each way per control step). Another policy kind can be passed as such a function."""
+    if isinstance(policy, TorchPolicy):
+        actor = policy.to(str(dev)).actor
+    elif isinstance(policy, OnnxPolicy):
+        actor = onnx_actor(policy)
+        if actor is None:
+            print(f"[eval] warp: {policy.path}: not the Actor's graph, onnxruntime on the host", flush=True)
+            return lambda obs: torch.from_numpy(policy(obs.cpu().numpy())).to(dev, torch.float32)
+        actor = actor.to(dev)
+    else:
+        return policy
+    return torch.no_grad()(actor)
+
+
+class StepTimer:
+    """--verbose: wall seconds per phase of the control step, the device synchronized at each phase's end."""
+
+    def __init__(self, on: bool, cuda: bool):
+        self.on, self.cuda = on, cuda
+        self.restart()
+
+    def restart(self):
+        self.seconds, self.last = {}, time.perf_counter()
+
+    def __call__(self, phase: str):
+        if self.on:
+            if self.cuda:
+                torch.cuda.synchronize()
+            now = time.perf_counter()
+            self.seconds[phase] = self.seconds.get(phase, 0.0) + now - self.last
+            self.last = now
 
 
 def rollout_warp(m: mujoco.MjModel, clips: list[dict], policy, meta: dict, device: str = "cpu",
-                 njmax: int = 300, nconmax: int = 64) -> list[dict]:
-    """The same control loop as rollout_mujoco, batched over worlds in MuJoCo Warp (float32). A world that ended
-    (clip over, torso on the floor, unstable) is frozen: its qpos/qvel are written back every control step."""
+                 njmax: int = 300, nconmax: int = 64, keep=(), verbose: bool = False) -> list[dict]:
+    """The same control loop as rollout_mujoco, batched over worlds in MuJoCo Warp (float32), all on the device.
+    A world that ended (clip over, torso on the floor, unstable) is frozen: it gets back the state it ended in before
+    every control step and keeps its targets. Per control step: stage 1 (freeze, mj_step1, failure tests, errors
+    summed: warp_kernels), observation and policy (torch), stage 2 (4 substeps, torque statistics); on GPU each
+    stage is one CUDA graph. Per clip: clip_metrics()'s result from the device sums; the clips of `keep` (indices)
+    also get `record` (qpos per step, the 4 substep torques per step: what _trace needs). policy: TorchPolicy,
+    OnnxPolicy or a function of device tensors (see device_policy)."""
     import warp as wp
     import mujoco_warp as mjw
+    K = warp_kernels()
+    dev = resolve_device(device)
+    cuda, wdev = dev.type == "cuda", str(dev)  # "cuda:N" or "cpu": the same name for torch and Warp
+    if cuda:
+        share_cuda_stream(wp, dev)
     m = _copy_with_gains(m, meta)
     N = len(clips); lens = np.array([len(c["joint_pos"]) for c in clips]); Tmax = int(lens.max())
     pad = lambda a: np.concatenate([a, np.repeat(a[-1:], Tmax - len(a), 0)]) if len(a) < Tmax else a  # noqa: E731
-    cmd = np.stack([pad(motion_command(c, meta["ref_vel"])) for c in clips])  # (N, Tmax, 64)
-    q_ref = np.stack([pad(c["joint_pos"]) for c in clips])  # (N, Tmax, 29)
-    q_nom, alpha = np.asarray(meta["default_joint_pos"]), np.asarray(meta["action_scale"])
-    recs = [_new_record(int(n)) for n in lens]
+    f32, f64 = dict(device=dev, dtype=torch.float32), dict(device=dev, dtype=torch.float64)
+    i32 = dict(device=dev, dtype=torch.int32)
+    stack = lambda xs, **kw: torch.as_tensor(np.stack([pad(x) for x in xs], 1), **kw)  # noqa: E731 - (Tmax, N, ...)
+    bodies = [0] + eval_body_ids(m)  # the pelvis, then the 9 evaluation bodies (clip body order)
+    cmd = stack([motion_command(c, meta["ref_vel"]) for c in clips], **f32)  # (Tmax, N, 64)
+    ref_jp, ref_jv = stack([c["joint_pos"] for c in clips], **f64), stack([c["joint_vel"] for c in clips], **f64)
+    ref_p = stack([c["body_pos_w"][:, bodies] for c in clips], **f64)  # (Tmax, N, 10, 3)
+    ref_q = stack([c["body_quat_w"][:, bodies] for c in clips], **f64)  # (Tmax, N, 10, 4)
+    q_nom, alpha = torch.as_tensor(meta["default_joint_pos"], **f64), torch.as_tensor(meta["action_scale"], **f64)
+    down = torch.tensor([0.0, 0.0, -1.0], **f64).expand(N, 3)
+    act = device_policy(policy, dev)
     con = Contacts(m)
-    with wp.ScopedDevice(device):
+    is_torso = torch.zeros(m.ngeom, **i32); is_torso[torch.as_tensor(con.torso, device=dev)] = 1
+    keep = sorted(keep)
+    keep_slot = torch.full((N,), -1, **i32); keep_slot[torch.as_tensor(keep, dtype=torch.long, device=dev)] = torch.arange(len(keep), **i32)
+    # per-world results, summed on the device (read back once): done, fail_step, flag (WARP_FLAGS), errors, torques
+    done, fail_step, flag = torch.zeros(N, **i32), torch.full((N,), -1, **i32), torch.zeros(N, **i32)
+    err_sum, n_meas = torch.zeros(N, len(ERROR_METRICS), **f64), torch.zeros(N, **i32)
+    tau_sum, tau_max, tau_bad = torch.zeros(N, 3, **f64), torch.zeros(N, 3, **f64), torch.zeros(N, 3, **i32)
+    n_act, fallen, step = torch.zeros(N, **i32), torch.zeros(N, **i32), torch.zeros(1, **i32)
+    rec_qpos = torch.full((Tmax, max(len(keep), 1), 36), float("nan"), **f32)
+    rec_tau = torch.full((Tmax, max(len(keep), 1), DECIMATION, 29), float("nan"), **f32)
+    W = wp.from_torch
+    with wp.ScopedDevice(wdev), torch.no_grad():
         mw = mjw.put_model(m)
         mw.opt.warn_overflow = int(mw.opt.warn_overflow) & WARP_SIZE_OVERFLOW  # solver iteration caps are not errors
         dw = mjw.put_data(m, mujoco.MjData(m), nworld=N, nconmax=nconmax, njmax=njmax)
+        qpos, qvel, ctrl = wp.to_torch(dw.qpos), wp.to_torch(dw.qvel), wp.to_torch(dw.ctrl)  # (N, 36) (N, 35) (N, 29)
         s0 = [reference_state(c, 0) for c in clips]
-        qpos, qvel = np.stack([s[0] for s in s0]), np.stack([s[1] for s in s0])
-        dw.qpos.assign(qpos.astype(np.float32)); dw.qvel.assign(qvel.astype(np.float32))
-        hist = History(N, meta["block_dim"], meta["history"])
-        last_action = np.zeros((N, 29))
-        done = np.zeros(N, bool)
-        ctrl = np.zeros((N, 29))
-        for k in range(Tmax):
-            if k > 0 and done.any():  # freeze the finished worlds
-                qpos[~done], qvel[~done] = dw.qpos.numpy()[~done], dw.qvel.numpy()[~done]
-                dw.qpos.assign(qpos.astype(np.float32)); dw.qvel.assign(qvel.astype(np.float32))
-            mjw.step1(mw, dw)  # kinematics, contacts at state k
-            qpos, qvel = dw.qpos.numpy().astype(np.float64), dw.qvel.numpy().astype(np.float64)
-            xpos, xquat = dw.xpos.numpy()[:, 1:], dw.xquat.numpy()[:, 1:]
-            nacon = int(dw.nacon.numpy()[0])
-            g, wid = dw.contact.geom.numpy()[:nacon], dw.contact.worldid.numpy()[:nacon]
-            dist = dw.contact.dist.numpy()[:nacon]
-            hit = ((((g[:, 0] == con.floor) & np.isin(g[:, 1], con.torso)) |
-                    ((g[:, 1] == con.floor) & np.isin(g[:, 0], con.torso))) & (dist <= 0))
-            fallen = np.zeros(N, bool); fallen[wid[hit]] = True
-            qacc = dw.qacc.numpy()  # C MuJoCo's mjWARN_BADQACC: non-finite or |qacc| > mjMAXVAL (1e10)
-            bad = ~(np.isfinite(qpos).all(1) & (np.abs(qvel) < MAX_QVEL).all(1) & (np.abs(qacc) < 1e10).all(1))
-            over = (dw.overflow.numpy() & WARP_SIZE_OVERFLOW) if hasattr(dw, "overflow") else None
-            for i in np.flatnonzero(~done):
-                r = recs[i]
-                if bad[i]:
-                    r["flag"], r["fail_step"] = "unstable", k; done[i] = True; continue
-                r["qpos"][k], r["qvel"][k], r["xpos"][k], r["xquat"][k] = qpos[i], qvel[i], xpos[i], xquat[i]
-                if fallen[i]:
-                    r["fail_step"] = k; done[i] = True
-                elif k == lens[i] - 1:
-                    done[i] = True
-            if over is not None and np.any(over):
-                for i in np.flatnonzero(over.reshape(-1)[:N]):
-                    if not recs[i]["flag"]:
-                        recs[i]["flag"] = "warp overflow"
-            if done.all():
-                break
-            block = np.concatenate([cmd[:, k], proprioception(qpos, qvel, last_action, q_nom)], 1)
-            if k == 0:
-                hist.reset(block)
-            obs = hist.actor_input(block)
-            if meta.get("future", 0) > 0:  # --future K: the commands ahead (padding repeats each clip's last frame)
-                obs = np.concatenate([obs, future_block(cmd, k, meta["future"], meta["future_spacing"])], 1)
-            a = policy(obs)  # (N, 29)
-            base = q_ref[:, k] if meta["residual"] else q_nom
-            ctrl = np.where(done[:, None], ctrl, base + alpha * a)  # frozen worlds keep their last targets
-            last_action = np.where(done[:, None], last_action, a)
-            dw.ctrl.assign(ctrl.astype(np.float32))
-            mjw.step2(mw, dw)
-            taus = [dw.actuator_force.numpy().copy()]  # .numpy() is a view on CPU
+        qpos.copy_(torch.as_tensor(np.stack([s[0] for s in s0]), **f32))
+        qvel.copy_(torch.as_tensor(np.stack([s[1] for s in s0]), **f32))
+        frozen_qpos, frozen_qvel = qpos.clone(), qvel.clone()
+        overflow = dw.overflow if hasattr(dw, "overflow") else wp.zeros(N, dtype=int)
+        tau = torch.zeros(DECIMATION, N, 29, **f32)  # actuator forces of the 4 substeps after a control step
+        tau_w = [W(tau[s]) for s in range(DECIMATION)]
+        step_w, fallen_w = W(step), W(fallen)  # the control step k on the device (graphs read it there)
+        stage1_args = [step_w, W(torch.as_tensor(lens - 1, **i32)), dw.qpos, dw.qvel, dw.qacc, dw.xpos, dw.xquat,
+                       W(torch.as_tensor(bodies[1:], **i32) + 1), W(ref_p, dtype=wp.vec3d), W(ref_q, dtype=wp.vec4d),
+                       W(ref_jp), W(ref_jv), fallen_w, overflow, WARP_SIZE_OVERFLOW, MAX_QVEL, W(done),
+                       W(fail_step), W(flag), W(err_sum), W(n_meas), W(frozen_qpos), W(frozen_qvel), W(keep_slot),
+                       W(rec_qpos)]
+        torso_args = [dw.nacon, dw.contact.geom, dw.contact.worldid, dw.contact.dist, con.floor, W(is_torso), fallen_w]
+        torque_args = [step_w, W(tau), W(done), len(LOWER), W(tau_sum), W(tau_max), W(tau_bad), W(n_act), W(keep_slot),
+                       W(rec_tau)]
+        freeze_args = [W(done), W(frozen_qpos), W(frozen_qvel), dw.qpos, dw.qvel]
+
+        def stage1(d):  # state k: frozen worlds put back, kinematics and contacts, failure tests, errors
+            wp.launch(K.freeze_ended, N, inputs=freeze_args)
+            mjw.step1(mw, d)
+            fallen_w.zero_()
+            wp.launch(K.torso_floor, len(d.contact.dist), inputs=torso_args)
+            wp.launch(K.measure_step, N, inputs=stage1_args)
+
+        def stage2(d, tau_out):  # the 4 physics substeps after the targets of step k, torque statistics, k += 1
+            mjw.step2(mw, d); wp.copy(tau_out[0], d.actuator_force)
             for s in range(1, DECIMATION):
-                mjw.step(mw, dw)
-                taus.append(dw.actuator_force.numpy().copy())
-            taus = np.stack(taus, 1)  # (N, 4, 29)
-            for i in np.flatnonzero(~done):
-                recs[i]["tau"][k] = taus[i]
-    return recs
+                mjw.step(mw, d); wp.copy(tau_out[s], d.actuator_force)
+            wp.launch(K.torque_stats, N, inputs=torque_args)
+            wp.launch(K.next_step, 1, inputs=[step_w])
+
+        step1, step2 = Graphed(wp, lambda: stage1(dw), wdev, cuda), Graphed(wp, lambda: stage2(dw, tau_w), wdev, cuda)
+
+        target, last_action = torch.zeros(N, 29, **f64), torch.zeros(N, 29, **f64)
+        H, B = meta["history"], meta["block_dim"]
+        hist = torch.zeros(N, H, B, **f32)  # the H previous blocks, oldest first
+        future = meta.get("future", 0)
+        future_offsets = meta.get("future_spacing", 4) * torch.arange(1, future + 1, device=dev)
+        timer = StepTimer(verbose, cuda)
+        t_loop = time.perf_counter()
+        for k in range(Tmax):
+            step1()
+            timer("physics and metric kernels")
+            if k == Tmax - 1 or (k % 16 == 15 and bool((done != 0).all())):  # one host sync every 16 steps
+                break
+            frozen = (done != 0)[:, None]
+            block = torch.cat([cmd[k], proprioception_t(qpos.double(), qvel.double(), last_action, q_nom, down)], 1)  # eqs. 1-3
+            if k == 0:
+                hist[:] = block[:, None]
+            obs = torch.cat([block, hist.reshape(N, H * B)], 1)  # (N, B (1 + H))
+            if future > 0:  # --future K: c_{k+s} .. c_{k+Ks}, clamped (padding repeats each clip's last frame)
+                ahead = torch.clamp(k + future_offsets, max=Tmax - 1)
+                obs = torch.cat([obs, cmd[ahead].transpose(0, 1).reshape(N, -1)], 1)
+            if H > 0:  # push b_t for the next step
+                hist = torch.cat([hist[:, 1:], block[:, None]], 1)
+            timer("observation and targets")
+            a = act(obs).double()  # (N, 29)
+            timer("policy")
+            base = ref_jp[k] if meta["residual"] else q_nom  # q_target = base + alpha a (eqs. 4-6)
+            target = torch.where(frozen, target, base + alpha * a)  # frozen worlds keep their last targets
+            last_action = torch.where(frozen, last_action, a)
+            ctrl.copy_(target)
+            timer("observation and targets")
+            step2()
+            timer("physics and metric kernels")
+            if k == 0:  # time the steady state: the first step loads the kernels and records the graphs
+                timer.restart(); t_loop = time.perf_counter()
+        steps = k  # timed steps (the first one left out)
+        host = lambda t: t.cpu().numpy()  # noqa: E731 - the one read-back (waits for the device)
+        err, n_meas, fail_step, flag = host(err_sum), host(n_meas), host(fail_step), host(flag)
+        tsum, tmax, tbad, n_act = host(tau_sum), host(tau_max), host(tau_bad), host(n_act)
+        rec_qpos, rec_tau = host(rec_qpos).astype(np.float64), host(rec_tau).astype(np.float64)
+        wall = time.perf_counter() - t_loop
+    if steps > 0:
+        split = ", ".join(f"{p} {1e3 * s / steps:.2f}" for p, s in timer.seconds.items())
+        print(f"[eval] warp: {N} worlds x {steps} control steps on {wdev}: {1e3 * wall / steps:.2f} ms per control step, "
+              f"{N * steps / wall:.0f} world-steps/s" + (f" (synchronized at each phase: {split} ms)" if verbose else ""),
+              flush=True)
+    out = []
+    for i in range(N):  # clip_metrics() from the device sums
+        n, fs, fl = int(lens[i]), int(fail_step[i]), WARP_FLAGS[flag[i]]
+        r = {k: float(err[i, j] / n_meas[i]) if n_meas[i] else float("nan") for j, k in enumerate(ERROR_METRICS)}
+        for j, (g, nj) in enumerate((("all", 29), ("upper", len(UPPER)), ("lower", len(LOWER)))):
+            ok = n_act[i] > 0 and not tbad[i, j]
+            r[f"tau_mean_{g}"] = float(tsum[i, j] / (n_act[i] * DECIMATION * nj)) if ok else float("nan")
+            r[f"tau_max_{g}"] = float(tmax[i, j]) if ok else float("nan")
+        r["success"] = fs < 0 and fl == ""
+        r["completion"] = 1.0 if fs < 0 else fs / max(n - 1, 1)
+        r.update(fail_step=fs, steps=n, seconds=(n - 1) * CONTROL_DT, flag=fl)
+        if i in keep:
+            j = keep.index(i)
+            r["record"] = {"qpos": rec_qpos[:n, j], "tau": rec_tau[:max(n - 1, 0), j], "n": n, "fail_step": fs, "flag": fl}
+        out.append(r)
+    return out
 
 
 def run_warp(policies, units, args, keep: set) -> list[list[dict]]:
@@ -1226,7 +1598,6 @@ def run_warp(policies, units, args, keep: set) -> list[list[dict]]:
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     m = load_model(args.model)
     body_names = [m.body(i).name for i in range(1, 31)]
-    eval_ids = eval_body_ids(m)
     clips = [slice_clip(load_clip(f, body_names), lo, hi, name) for name, f, lo, hi in units]
     modes = wrist_modes(args.wrist_ref, len(policies))
     zeroed = [zero_wrists(m, c) for c in clips] if any(modes) else []
@@ -1242,19 +1613,20 @@ def run_warp(policies, units, args, keep: set) -> list[list[dict]]:
                 res.update(valid=False, flag="torso on the floor at the first frame")
             out.append(res)
         pol = load_policy(kind, path)
-        if isinstance(pol, TorchPolicy) and device.startswith("cuda"):
-            pol.to(device)
         ids = [i for i, r in enumerate(out) if r["valid"]]
         ids.sort(key=lambda i: len(clips_p[i]["joint_pos"]))  # similar lengths share a batch
         for b in range(0, len(ids), args.max_worlds):
             chunk = ids[b:b + args.max_worlds]
+            kept = [j for j, i in enumerate(chunk) if pi == 0 and out[i]["clip"] in keep]
             t0 = time.time()
-            recs = rollout_warp(m, [clips_p[i] for i in chunk], pol, pol.meta, device, args.njmax, args.nconmax)
+            res = rollout_warp(m, [clips_p[i] for i in chunk], pol, pol.meta, device, args.njmax, args.nconmax, kept,
+                               args.verbose)
             wall = time.time() - t0
-            print(f"[eval] warp: policy {pi}, batch of {len(chunk)} worlds x {max(r['n'] for r in recs)} steps in {wall:.0f} s", flush=True)
-            for i, rec in zip(chunk, recs):
-                out[i].update(clip_metrics(rec, clips_p[i], eval_ids), wall=wall / len(chunk))
-                if pi == 0 and out[i]["clip"] in keep:
+            print(f"[eval] warp: policy {pi}, batch of {len(chunk)} worlds x {max(r['steps'] for r in res)} steps in {wall:.0f} s", flush=True)
+            for i, r in zip(chunk, res):
+                rec = r.pop("record", None)
+                out[i].update(r, wall=wall / len(chunk))
+                if rec is not None:
                     out[i]["trace"] = _trace(rec, clips_p[i])
         per_policy.append(out)
     return per_policy
