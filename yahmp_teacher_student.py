@@ -21,6 +21,7 @@ checkpoint has exactly yahmp_ppo.py's format, so yahmp_eval.py, yahmp_deploy.py 
 Conventions (model, clip format, observation layout, checkpoint, ONNX metadata) are written down in FORMATS.md.
 """
 
+import contextlib
 import csv
 import dataclasses
 import glob
@@ -1706,7 +1707,9 @@ def ppo_update(actor, critic, optimizer, batch: dict, args: Args, lr: float, wor
     teacher_sigma (n, 29)), and the loss adds, on each mini-batch, kl_coef * KL(pi_student || pi_teacher)
     (--distill kl) or action_coef * action_matching(mu_student, mu_teacher) (--distill action); both terms are
     logged (loss/teacher_kl, loss/action_matching) whichever is trained."""
+    # TEACHER-STUDENT
     distill = "teacher_mu" in batch  # student stage
+    # end TEACHER-STUDENT
     n = batch["obs"].shape[0]
     mb = n // args.num_minibatches
     stats = {k: torch.zeros((), device=batch["obs"].device) for k in
@@ -1733,6 +1736,7 @@ def ppo_update(actor, critic, optimizer, batch: dict, args: Args, lr: float, wor
                 for g in optimizer.param_groups:
                     g["lr"] = lr
             pg, v_loss, entropy = parts
+            # TEACHER-STUDENT
             if distill:  # L_student = L_PPO + lambda KL(pi_student || pi_teacher) (closed form, summed over actions)
                 teacher_kl = diag_gaussian_kl(mu, sigma, batch["teacher_mu"][idx], batch["teacher_sigma"][idx]).mean()
                 bc = action_matching(mu, batch["teacher_mu"][idx], args.distill_loss)
@@ -1740,6 +1744,7 @@ def ppo_update(actor, critic, optimizer, batch: dict, args: Args, lr: float, wor
                     loss = loss + kl_coef * teacher_kl
                 else:  # L_student = L_PPO + beta action_matching(mu_student, mu_teacher)
                     loss = loss + action_coef * bc
+            # end TEACHER-STUDENT
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if world_size > 1:  # gradients all-reduced (mean) over ranks
@@ -1760,9 +1765,11 @@ def ppo_update(actor, critic, optimizer, batch: dict, args: Args, lr: float, wor
                 stats["loss/kl"] += kl
                 stats["loss/clipfrac"] += ((ratio - 1).abs() > args.clip_coef).float().mean()
                 stats["charts/lr_mean"] += lr  # the rule adapts per mini-batch: log the mean it used
+                # TEACHER-STUDENT
                 if distill:
                     stats["loss/teacher_kl"] = stats.get("loss/teacher_kl", 0.0) + teacher_kl.detach()
                     stats["loss/action_matching"] = stats.get("loss/action_matching", 0.0) + bc.detach()
+                # end TEACHER-STUDENT
             count += 1
     return {k: float(v) / count for k, v in stats.items()}, lr
 
@@ -1853,6 +1860,123 @@ def export_onnx(ckpt_path: str) -> Path:
         p.key, p.value = k, v
     onnx.save(model, str(out))
     return out
+
+
+# ======================================================================================================
+# BENCHMARK (--benchmark): a time split that costs nothing in training, and the one table it prints
+# ======================================================================================================
+class Timer:
+    """`with timer("policy"):` adds the block's wall time, synchronized with the device, to timer.split; while
+    timer.on is False (training, and the first benchmark phases) it does nothing and never synchronizes."""
+
+    def __init__(self, device: torch.device):
+        self.on, self.split = False, {}
+        self.sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        if not self.on:
+            yield
+            return
+        self.sync()
+        t = time.perf_counter()
+        yield
+        self.sync()
+        self.split[name] = self.split.get(name, 0.0) + time.perf_counter() - t
+
+
+class Benchmark:
+    """--benchmark's phases over 2 + 2n iterations: 2 warm-up iterations (kernel loads, graph capture, cuDNN
+    autotuning), n timed end to end without any sync, then n more with the synchronized split (the trainer's Timer
+    and the env's own split of its step); report() adds physics alone and prints one table."""
+
+    def __init__(self, args: Args, env: "TrackingEnv", timer: Timer, start_iter: int):
+        self.args, self.env, self.timer, self.start, self.n = args, env, timer, start_iter, args.benchmark_iterations
+        self.t_e2e = self.t_split = 0.0
+
+    def begin_iteration(self, iteration: int):
+        k = iteration - self.start
+        if k in (2, 2 + self.n):
+            self.timer.sync()
+        if k == 2:
+            self._t0 = time.perf_counter()
+        elif k == 2 + self.n:
+            self.t_e2e = time.perf_counter() - self._t0
+            self.env.timing, self.timer.on = {}, True
+            self._t0 = time.perf_counter()
+
+    def physics_only(self, device: torch.device) -> float:
+        """env steps/s of the physics alone: zero actions, the same model and contact settings."""
+        env = self.env
+        env.ctrl.copy_(env.joint_targets(torch.zeros(env.N, 29, device=device)))
+        env.physics()
+        self.timer.sync()
+        t, n = time.perf_counter(), max(20, 2 * self.args.num_steps)
+        for _ in range(n):
+            env.physics()
+        self.timer.sync()
+        return n * env.N / (time.perf_counter() - t)
+
+    def report(self, device: torch.device, world_size: int):
+        args, env, n_it, T, N = self.args, self.env, self.n, self.args.num_steps, self.env.N
+        self.timer.sync()
+        self.t_split = time.perf_counter() - self._t0
+        split = {**self.timer.split, **env.timing}
+        env.timing, self.timer.on = None, False
+        phys_sps, e2e = self.physics_only(device), n_it * T * N / self.t_e2e
+        if device.type == "cuda":
+            free, total = torch.cuda.mem_get_info(device)
+            peak = torch.cuda.max_memory_allocated(device) / 2**30
+            mem = f"torch peak {peak:.2f}, device used {(total - free) / 2**30:.2f}"
+        else:
+            mem = "n/a (cpu)"
+        name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+        print("\n" + "=" * 76)
+        print(f"YAHMP benchmark: {name}, {N} envs x {world_size} rank(s), {n_it} iterations x {T} steps per phase")
+        print(f"flags: ref_vel={args.ref_vel} history={args.history} residual={args.residual} "
+              f"actuation={args.actuation} hand_force={args.hand_force} domain_rand={args.domain_rand} "
+              f"nconmax={args.nconmax} njmax={args.njmax} clips={env.lib.num_clips}")
+        print("-" * 76)
+        print(f"{'end-to-end env steps/s (collection + learning)':52s} {e2e:14.0f}")
+        print(f"{'physics-only env steps/s (zero actions, 4 substeps)':52s} {phys_sps:14.0f}")
+        print(f"{'end-to-end / physics-only':52s} {e2e / phys_sps:14.1%}")
+        print(f"{'memory (GiB)':40s} {mem:>26s}")
+        print("-" * 76)
+        print("time split per iteration, synchronized (ms):")
+        for k in ["physics", "observation", "obs_reward_reset", "sampling", "policy", "ppo_update"]:
+            print(f"  {k:50s} {1000 * split.get(k, 0.0) / n_it:12.1f}")
+        print(f"  {'total with the split (wall)':50s} {1000 * self.t_split / n_it:12.1f}")
+        print(f"  {'total end to end, unsynchronized (wall)':50s} {1000 * self.t_e2e / n_it:12.1f}")
+        print("=" * 76, flush=True)
+
+
+def behaviour_statistics(actor, critic, buf: dict, critic_obs, args: Args, world_size: int) -> dict:
+    """The rollout as one flat batch for ppo_update. The running normalizers are updated from it first; the
+    behaviour statistics (mu, sigma, log-prob, value) are then evaluated under the new statistics in one batched
+    pass, so that the update's ratios and KL start from 0 (first iteration: raw -> normalized inputs would otherwise
+    look like a huge policy change); GAE advantages (normalized) and returns."""
+    T, N = buf["rewards"].shape
+    keys = ["obs", "critic_obs", "actions", "logprobs", "mu", "sigma", "values"]
+    flat = {k: buf[k].flatten(0, 1) for k in keys}  # (T * N, ...) views of buf
+    actor.normalizer.update(flat["obs"])
+    critic.normalizer.update(flat["critic_obs"])
+    if world_size > 1:  # average over ranks so all ranks keep identical normalizers
+        for nrm in (actor.normalizer, critic.normalizer):
+            for b in (nrm.mean, nrm.var):
+                torch.distributed.all_reduce(b)
+                b /= world_size
+    for chunk in torch.arange(T * N, device=flat["obs"].device).chunk(args.num_minibatches):
+        mu = actor(flat["obs"][chunk])
+        sigma = actor.log_std.exp().expand_as(mu)
+        flat["mu"][chunk], flat["sigma"][chunk] = mu, sigma
+        flat["logprobs"][chunk] = torch.distributions.Normal(mu, sigma).log_prob(flat["actions"][chunk]).sum(-1)
+        flat["values"][chunk] = critic(flat["critic_obs"][chunk])
+    last_value = critic(critic_obs)
+    adv, ret = compute_gae(buf["rewards"], buf["values"], buf["dones"], last_value, args.gamma, args.gae_lambda)
+    flat["returns"] = ret.flatten()
+    a = adv.flatten()
+    flat["advantages"] = (a - a.mean()) / (a.std() + 1e-8)
+    return flat
 
 
 # ======================================================================================================
@@ -2026,39 +2150,34 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
 
     # ---- storage (all on the device) ----
     T, N = args.num_steps, env.N  # N: this rank's envs
+    # TEACHER-STUDENT: obs holds the input the policy acts on (the teacher's privileged one is wider)
     buf = {"obs": torch.zeros(T, N, obs_dim, device=device),
+    # end TEACHER-STUDENT
            "critic_obs": torch.zeros(T, N, env.critic_dim, device=device),
            "actions": torch.zeros(T, N, 29, device=device), "logprobs": torch.zeros(T, N, device=device),
            "mu": torch.zeros(T, N, 29, device=device), "sigma": torch.zeros(T, N, 29, device=device),
            "rewards": torch.zeros(T, N, device=device), "values": torch.zeros(T, N, device=device),
            "dones": torch.zeros(T, N, dtype=torch.bool, device=device)}
-    if teacher is not None:  # clip and frame of every rollout state: the teacher's future commands
+    # TEACHER-STUDENT: clip and frame of every rollout state (the teacher's future commands)
+    if teacher is not None:
         buf["clip"] = torch.zeros(T, N, dtype=torch.long, device=device)
         buf["frame"] = torch.zeros(T, N, dtype=torch.long, device=device)
+    # end TEACHER-STUDENT
     _, obs, critic_obs = env.observations()
     # --iterations is the total of the run (a resumed run goes on up to it)
     iterations = 2 * args.benchmark_iterations + 2 if args.benchmark else max(args.iterations - start_iter, 0)
     ep_return = torch.zeros(N, device=device)
     ret_sum = torch.zeros((), device=device, dtype=torch.float64)
     ret_count = torch.zeros((), device=device, dtype=torch.float64)
-    split = {"physics": 0.0, "observation": 0.0, "obs_reward_reset": 0.0, "sampling": 0.0, "policy": 0.0,
-             "ppo_update": 0.0}
-    t_train = time.time()
     it_times = []
-    timed = False  # benchmark phase 2: synchronizing time split
     if iterations == 0 and is_main:
         print(f"nothing to do: the run is at iteration {start_iter} of {args.iterations}")
-    sync = (lambda: torch.cuda.synchronize()) if device.type == "cuda" else (lambda: None)  # noqa: E731
+    timer = Timer(device)  # --benchmark's time split (a no-op otherwise)
+    bench = Benchmark(args, env, timer, start_iter) if args.benchmark else None
 
     for iteration in range(start_iter, start_iter + iterations):
-        if args.benchmark and iteration == start_iter + 2:  # warm-up done: end-to-end phase
-            sync()
-            t_bench = time.perf_counter()
-        if args.benchmark and iteration == start_iter + 2 + args.benchmark_iterations:  # time-split phase
-            sync()
-            t_e2e = time.perf_counter() - t_bench
-            env.timing, timed = {}, True
-            t_split = time.perf_counter()
+        if bench is not None:
+            bench.begin_iteration(iteration)
         t_iter = time.time()
         t_collect = time.time()
         if hf_stages is not None:  # hand-force curriculum: the fraction range of this iteration's stage
@@ -2066,97 +2185,62 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
         # ======================= ROLLOUT =======================
         with torch.no_grad():
             for step in range(T):
-                if timed:
-                    sync()
-                    tp = time.perf_counter()
-                # (log-probs, means and values of the batch are evaluated after the rollout, see LEARNING)
-                policy_obs = teacher_obs(obs, critic_obs) if stage == "teacher" else obs
-                if teacher is not None:
-                    buf["clip"][step], buf["frame"][step] = env.clip, env.frame
-                mu = actor(policy_obs)
-                action = mu + actor.log_std.exp() * torch.randn_like(mu)
-                if timed:
-                    sync()
-                    split["policy"] += time.perf_counter() - tp
+                with timer("policy"):  # (log-probs, means and values of the batch: behaviour_statistics)
+                    # TEACHER-STUDENT: the teacher acts on its privileged input; the student records the
+                    # states' (clip, frame) for the teacher's future commands
+                    policy_obs = teacher_obs(obs, critic_obs) if stage == "teacher" else obs
+                    if teacher is not None:
+                        buf["clip"][step], buf["frame"][step] = env.clip, env.frame
+                    mu = actor(policy_obs)
+                    # end TEACHER-STUDENT
+                    action = mu + actor.log_std.exp() * torch.randn_like(mu)
+                # TEACHER-STUDENT: the batch keeps the input the policy acted on
                 buf["obs"][step], buf["critic_obs"][step], buf["actions"][step] = policy_obs, critic_obs, action
+                # end TEACHER-STUDENT
                 obs, critic_obs, reward, terminated, truncated, terminal_critic = env.step(action)
-                # bootstrap time-outs with the value of the state at the time-out (paper: time-outs bootstrap)
-                if timed:
-                    sync()
-                    tp = time.perf_counter()
-                reward = reward + args.gamma * critic(terminal_critic) * truncated.float()
-                if timed:
-                    sync()
-                    split["policy"] += time.perf_counter() - tp
+                with timer("policy"):  # bootstrap time-outs with the value of the state at the time-out
+                    reward = reward + args.gamma * critic(terminal_critic) * truncated.float()
                 buf["rewards"][step], buf["dones"][step] = reward, terminated | truncated
                 ep_return += reward
                 done = terminated | truncated
                 ret_sum += (ep_return * done.float()).sum().double()
                 ret_count += done.float().sum().double()
                 ep_return.masked_fill_(done, 0.0)
-        sync()  # one sync per iteration: an honest collection / learning time split in the logs
+        timer.sync()  # one sync per iteration: an honest collection / learning time split in the logs
         t_collect = time.time() - t_collect
         env_steps += T * N * world_size
 
         # ======================= LEARNING =======================
-        if timed:
-            sync()
-            tu = time.perf_counter()
         t_learn = time.time()
-        with torch.no_grad():
-            keys = ["obs", "critic_obs", "actions", "logprobs", "mu", "sigma", "values"]
-            flat = {k: buf[k].flatten(0, 1) for k in keys}  # (T * N, ...) views of buf
-            # running normalizers updated from this rollout; the behaviour statistics (mu, log-prob, value) are then
-            # evaluated under the new statistics, in one batched pass, so that the update's ratios and KL start
-            # from 0 (first iteration: raw -> normalized inputs would otherwise look like a huge policy change)
-            actor.normalizer.update(flat["obs"])
-            critic.normalizer.update(flat["critic_obs"])
-            if world_size > 1:  # average over ranks so all ranks keep identical normalizers
-                for nrm in (actor.normalizer, critic.normalizer):
-                    for b in (nrm.mean, nrm.var):
-                        torch.distributed.all_reduce(b)
-                        b /= world_size
-            for chunk in torch.arange(T * N, device=device).chunk(args.num_minibatches):
-                mu = actor(flat["obs"][chunk])
-                sigma = actor.log_std.exp().expand_as(mu)
-                flat["mu"][chunk], flat["sigma"][chunk] = mu, sigma
-                flat["logprobs"][chunk] = torch.distributions.Normal(mu, sigma).log_prob(flat["actions"][chunk]).sum(-1)
-                flat["values"][chunk] = critic(flat["critic_obs"][chunk])
-            last_value = critic(critic_obs)
-            adv, ret = compute_gae(buf["rewards"], buf["values"], buf["dones"], last_value, args.gamma, args.gae_lambda)
-            flat["returns"] = ret.flatten()
-            lam = beta = 0.0
-            if teacher is not None:  # the frozen teacher's distribution at the batch states (inference mode, in
-                # mini-batch-sized chunks; its std is a constant); lambda linear 0.1 -> 0.07 over the iterations
-                # (--distill kl), or beta linear 1.0 -> 0.0 over 10,000 iterations (--distill action)
-                flat["teacher_mu"] = torch.empty(T * N, 29, device=device)
-                clip, frame = buf["clip"].flatten(), buf["frame"].flatten()
-                for chunk in torch.arange(T * N, device=device).chunk(args.num_minibatches):
-                    with torch.inference_mode():
-                        t_obs = teacher_obs(flat["obs"][chunk], flat["critic_obs"][chunk], clip[chunk], frame[chunk])
-                        t_mu = teacher(t_obs)
-                    flat["teacher_mu"][chunk] = t_mu
-                flat["teacher_sigma"] = teacher.log_std.exp().expand_as(flat["teacher_mu"])
-                if args.distill == "kl":
-                    lam = kl_lambda(iteration, args.kl_coef_iterations or start_iter + iterations, args.kl_coef_start,
-                                    args.kl_coef_end)
-                else:
-                    beta = kl_lambda(iteration, args.action_coef_iterations, args.action_coef_start,
-                                     args.action_coef_end)
-            a = adv.flatten()
-            flat["advantages"] = (a - a.mean()) / (a.std() + 1e-8)
-        stats, lr = ppo_update(actor, critic, optimizer, flat, args, lr, world_size, kl_coef=lam, action_coef=beta)
+        with timer("ppo_update"):
+            with torch.no_grad():
+                flat = behaviour_statistics(actor, critic, buf, critic_obs, args, world_size)
+                # TEACHER-STUDENT: the teacher's targets at the batch states and this iteration's coefficient
+                lam = beta = 0.0
+                if teacher is not None:  # the frozen teacher's distribution at the batch states (inference mode, in
+                    # mini-batch-sized chunks; its std is a constant); lambda linear 0.1 -> 0.07 over the iterations
+                    # (--distill kl), or beta linear 1.0 -> 0.0 over 10,000 iterations (--distill action)
+                    flat["teacher_mu"] = torch.empty(T * N, 29, device=device)
+                    clip, frame = buf["clip"].flatten(), buf["frame"].flatten()
+                    for chunk in torch.arange(T * N, device=device).chunk(args.num_minibatches):
+                        with torch.inference_mode():
+                            t_obs = teacher_obs(flat["obs"][chunk], flat["critic_obs"][chunk], clip[chunk], frame[chunk])
+                            t_mu = teacher(t_obs)
+                        flat["teacher_mu"][chunk] = t_mu
+                    flat["teacher_sigma"] = teacher.log_std.exp().expand_as(flat["teacher_mu"])
+                    if args.distill == "kl":
+                        lam = kl_lambda(iteration, args.kl_coef_iterations or start_iter + iterations, args.kl_coef_start,
+                                        args.kl_coef_end)
+                    else:
+                        beta = kl_lambda(iteration, args.action_coef_iterations, args.action_coef_start,
+                                         args.action_coef_end)
+            stats, lr = ppo_update(actor, critic, optimizer, flat, args, lr, world_size, kl_coef=lam, action_coef=beta)
+            # end TEACHER-STUDENT
         t_learn = time.time() - t_learn
-        if timed:
-            sync()
-            split["ppo_update"] += time.perf_counter() - tu
-        ts = time.perf_counter()
-        env.sampler.refresh()
-        if timed:
-            sync()
-            split["sampling"] += time.perf_counter() - ts
+        with timer("sampling"):
+            env.sampler.refresh()
         it_times.append(time.time() - t_iter)
-        if args.benchmark and rank == 0:
+        if bench is not None and rank == 0:
             print(f"benchmark iteration {iteration - start_iter + 1}/{iterations}: {it_times[-1]:.3f} s", flush=True)
 
         # ======================= LOGGING / CHECKPOINTS =======================
@@ -2173,14 +2257,17 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
                        "charts/time_collection_s": t_collect, "charts/time_learning_s": t_learn,
                        "charts/action_std": float(actor.log_std.detach().exp().mean()),
                        "charts/sampling_entropy": float(env.sampler.entropy())}
-            if teacher is not None:  # the coefficient of the term the student trains with
+            # TEACHER-STUDENT: the coefficient of the term the student trains with
+            if teacher is not None:
                 scalars.update({"charts/kl_coef": lam} if args.distill == "kl" else {"charts/action_coef": beta})
+            # end TEACHER-STUDENT
             if hf_stages is not None:
                 scalars["charts/hand_force_frac_low"] = env.hf_frac_lo
                 scalars["charts/hand_force_frac_high"] = env.hf_frac_lo + env.hf_frac_span
             for k, v in scalars.items():
                 writer.add_scalar(k, v, it_done)
             eta = (start_iter + iterations - it_done) * (sum(it_times[-10:]) / len(it_times[-10:]))
+            # TEACHER-STUDENT: the stage and the distillation term on the console
             distill = "" if teacher is None else (f"tkl {stats['loss/teacher_kl']:.4f} lam {lam:.3f} | "
                                                   if args.distill == "kl" else
                                                   f"bc {stats['loss/action_matching']:.4f} beta {beta:.3f} | ")
@@ -2192,52 +2279,12 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
                   f"std {scalars['charts/action_std']:.2f} | nan {int(es['env/nan_resets'])} "
                   f"ovf {int(es['env/overflow_resets'])} | "
                   f"ETA {eta / 60:6.1f} min", flush=True)
+            # end TEACHER-STUDENT
         if is_main and (it_done % args.save_every == 0 or it_done == start_iter + iterations):
             save(it_done)
 
-    if args.benchmark and rank == 0:
-        sync()
-        t_split = time.perf_counter() - t_split
-        n_it = args.benchmark_iterations
-        for k, v in env.timing.items():
-            split[k] = split.get(k, 0.0) + v
-        env.timing = None
-        # physics only: zero actions, same model and contact settings
-        env.ctrl.copy_(env.joint_targets(torch.zeros(N, 29, device=device)))
-        env.physics()
-        sync()
-        tp = time.perf_counter()
-        n_phys = max(20, T * 2)
-        for _ in range(n_phys):
-            env.physics()
-        sync()
-        phys_sps = n_phys * N / (time.perf_counter() - tp)
-        e2e = n_it * T * N / t_e2e
-        if device.type == "cuda":
-            free, total = torch.cuda.mem_get_info(device)
-            peak = torch.cuda.max_memory_allocated(device) / 2**30
-            mem = f"torch peak {peak:.2f}, device used {(total - free) / 2**30:.2f}"
-        else:
-            mem = "n/a (cpu)"
-        name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
-        print("\n" + "=" * 76)
-        print(f"[{stage}] YAHMP teacher-student benchmark: "
-              f"{name}, {N} envs x {world_size} rank(s), {n_it} iterations x {T} steps per phase")
-        print(f"flags: ref_vel={args.ref_vel} history={args.history} residual={args.residual} "
-              f"actuation={args.actuation} hand_force={args.hand_force} domain_rand={args.domain_rand} "
-              f"teacher_future={future}x{spacing} nconmax={args.nconmax} njmax={args.njmax} clips={env.lib.num_clips}")
-        print("-" * 76)
-        print(f"{'end-to-end env steps/s (collection + learning)':52s} {e2e:14.0f}")
-        print(f"{'physics-only env steps/s (zero actions, 4 substeps)':52s} {phys_sps:14.0f}")
-        print(f"{'end-to-end / physics-only':52s} {e2e / phys_sps:14.1%}")
-        print(f"{'memory (GiB)':40s} {mem:>26s}")
-        print("-" * 76)
-        print("time split per iteration, synchronized (ms):")
-        for k in ["physics", "observation", "obs_reward_reset", "sampling", "policy", "ppo_update"]:
-            print(f"  {k:50s} {1000 * split.get(k, 0.0) / n_it:12.1f}")
-        print(f"  {'total with the split (wall)':50s} {1000 * t_split / n_it:12.1f}")
-        print(f"  {'total end to end, unsynchronized (wall)':50s} {1000 * t_e2e / n_it:12.1f}")
-        print("=" * 76, flush=True)
+    if bench is not None and rank == 0:
+        bench.report(device, world_size)
     if writer is not None:
         writer.close()
     if args.benchmark and stage == "teacher":  # nothing was written: the student takes this teacher from memory

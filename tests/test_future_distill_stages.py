@@ -96,16 +96,20 @@ def test_eval_warp_rollout_agrees_with_mujoco_for_a_future_policy(tmp_path):
                 "critic": {}, "optimizer": {}, "meta": meta}, tmp_path / "f.pt")
     pol = E.TorchPolicy(str(tmp_path / "f.pt"))
     seen = []
-    policy = lambda obs: (seen.append(obs.copy()), pol(obs))[1]  # noqa: E731
-    recs = E.rollout_warp(m, clips_, policy, pol.meta, "cpu")
+
+    def policy(obs):  # rollout_warp's policy: a function of device tensors (the observations recorded)
+        seen.append(obs.cpu().numpy().copy())
+        return torch.as_tensor(pol(obs.cpu().numpy()))
+
+    res = E.rollout_warp(m, clips_, policy, pol.meta, "cpu", keep=[0, 1])
     ids = E.eval_body_ids(m)
     cmd = E.motion_command(clips_[1])
-    np.testing.assert_array_equal(seen[3][1, 1727:], cmd[[7, 11]].reshape(-1))  # frames 3 + 4, min(3 + 8, 11)
-    for clip, rw in zip(clips_, recs):
+    np.testing.assert_allclose(seen[3][1, 1727:], cmd[[7, 11]].reshape(-1), rtol=1e-6, atol=1e-6)  # 3 + 4, min(3 + 8, 11)
+    for clip, a in zip(clips_, res):
         rm = E.rollout_mujoco(m, clip, pol, pol.meta)
-        a, b = E.clip_metrics(rw, clip, ids), E.clip_metrics(rm, clip, ids)
+        b = E.clip_metrics(rm, clip, ids)
         assert a["fail_step"] == b["fail_step"] and a["flag"] == b["flag"] == ""
-        np.testing.assert_allclose(rw["qpos"], rm["qpos"], atol=2e-3)
+        np.testing.assert_allclose(a["record"]["qpos"], rm["qpos"], atol=2e-3)
 
 
 def test_future_block_of_eval_and_deploy_equals_ppo(env, clips):

@@ -52,9 +52,17 @@ RUN_DIRS = {"python yahmp_ppo.py": "runs/nominal",  # the checkpoints the later 
 DROPPED = {"--viewer": "needs a display"}  # flags left out of the run, with the reason
 
 
+WORDS: dict[str, list[str]] = {}  # README command -> its shell words (filled by readme_commands)
+
+
+def command_words(cmd: str) -> list[str]:
+    return WORDS.get(cmd) or cmd.split()
+
+
 def readme_commands() -> list[str]:
     """The commands of the ```bash blocks (a line continues while a quote is open), `&&` chains split, trailing
-    comments dropped; each as its shell words joined by spaces."""
+    comments dropped; each as its shell words joined by spaces (command_words() gives the words back, quoted
+    arguments such as --hand-force-stages "0:0.0,0.3 4000:0.0,0.6" kept whole)."""
     out = []
     for block in re.findall(r"```bash\n(.*?)```", (ROOT / "README.md").read_text(), re.S):
         pending = ""
@@ -70,6 +78,7 @@ def readme_commands() -> list[str]:
                 if w == "&&":
                     if part:
                         out.append(" ".join(part))
+                        WORDS[out[-1]] = part
                     part = []
                 else:
                     part.append(w)
@@ -84,7 +93,7 @@ def classify(cmd: str) -> tuple[str, str]:
         return "not_run", NOT_RUN[not_run[0]]
     if cmd in CHECKED:
         return "checked", str(CHECKED[cmd])
-    words = cmd.split()
+    words = command_words(cmd)
     if words[0] == "torchrun":
         return "parse", "several processes (tests/test_ppo.py runs 2 gloo ranks on the CPU)"
     script = next((w for w in words if w.startswith("yahmp_")), None)
@@ -150,11 +159,12 @@ def test_readme_commands_run(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
     env["PYTHONWARNINGS"] = "ignore"
     for i, (cmd, _, script) in enumerate(runs):
-        words = cmd.split()
+        words = command_words(cmd)
         args = words[words.index(script) + 1:]
         subst = {"runs/X/checkpoint.pt": "runs/nominal/checkpoint.pt", "runs/x/model.pt": "runs/nominal/checkpoint.pt",
                  "A.pt": "runs/nominal/checkpoint.pt", "../shared/motions/README.md": str(cats),
-                 "../shared/policies/g1_yahmp.onnx": str(onnx if onnx.exists() else work / "runs/nominal/checkpoint.onnx")}
+                 "../shared/policies/g1_yahmp.onnx": str(onnx if onnx.exists() else work / "runs/nominal/checkpoint.onnx"),
+                 "../shared/policies/twist2_1017_25k.onnx": str(SHARED / "policies" / "twist2_1017_25k.onnx")}
         if script == "yahmp_eval.py" and "--video" in args:  # the first window of a test clip
             first = next(ln for ln in (work / "data/test.txt").read_text().splitlines() if not ln.startswith("#"))
             stem = Path(first.strip()).stem
@@ -189,7 +199,7 @@ def test_readme_commands_run(tmp_path):
     for cmd, kind, _ in cmds:
         if kind != "parse":
             continue
-        words = cmd.split()
+        words = command_words(cmd)
         script = next(w for w in words if w.startswith("yahmp_"))
         args = words[words.index(script) + 1:]
         mod = {"yahmp_deploy.py": D, "yahmp_ppo.py": Y}[script]

@@ -3,6 +3,8 @@ observations (bit for bit), the teacher's input layout and future commands, the 
 teacher checkpoints (round trip, refusal of a mismatched teacher), the KL term of the PPO update, and a short run of
 both stages whose student checkpoint yahmp_eval.py reads."""
 import dataclasses
+import difflib
+import inspect
 import math
 
 import mujoco
@@ -406,3 +408,67 @@ def test_student_with_zero_lambda_is_yahmp_ppo(motions, tmp_path):
         assert torch.equal(v, b["sampler"][k]), k
     for sa, sb in zip(a["optimizer"]["state"].values(), b["optimizer"]["state"].values()):
         assert torch.equal(sa["exp_avg"], sb["exp_avg"]) and torch.equal(sa["exp_avg_sq"], sb["exp_avg_sq"])
+
+
+def _marked_lines(lines: list[str], what: str) -> set[int]:
+    """Indices of the lines inside `# TEACHER-STUDENT` ... `# end TEACHER-STUDENT` blocks (markers included)."""
+    marked, inside = set(), False
+    for i, ln in enumerate(lines):
+        if ln.strip().startswith("# TEACHER-STUDENT"):
+            assert not inside, f"{what}: nested TEACHER-STUDENT block at line {i}"
+            inside = True
+        if inside:
+            marked.add(i)
+        if ln.strip().startswith("# end TEACHER-STUDENT"):
+            assert inside, f"{what}: `# end TEACHER-STUDENT` without a block at line {i}"
+            inside = False
+    assert not inside, f"{what}: unclosed TEACHER-STUDENT block"
+    return marked
+
+
+def assert_differs_only_in_marked_blocks(ppo: list[str], ts: list[str], what: str):
+    """Every line where the teacher-student copy differs from yahmp_ppo.py lies in a marked block; a yahmp_ppo.py
+    line missing from the copy must be replaced by a marked block right there. So a change to yahmp_ppo.py that
+    is not copied fails, and `grep -n TEACHER-STUDENT` lists the whole difference."""
+    marked = _marked_lines(ts, what)
+    sm = difflib.SequenceMatcher(a=ppo, b=ts, autojunk=False)
+    for tag, i1, i2, j1, j2 in sm.get_opcodes():
+        if tag == "equal":
+            continue
+        unmarked = [ts[j] for j in range(j1, j2) if j not in marked]
+        assert not unmarked, f"{what}: lines of the copy that differ from yahmp_ppo.py outside a marked block: {unmarked}"
+        if j1 == j2:
+            assert {j1 - 1, j1} & marked, f"{what}: yahmp_ppo.py lines missing from the copy: {ppo[i1:i2]}"
+
+
+def _region(src: str, start: str, end: str) -> list[str]:
+    a = src.index(start)
+    return src[a:src.index(end, a)].splitlines()
+
+
+def _body(fn) -> list[str]:
+    """A function's source after its signature and docstring."""
+    lines = inspect.getsource(fn).splitlines()
+    k = next(i for i, ln in enumerate(lines) if ln.rstrip().endswith('"""') and i > 0 and '"""' in "".join(lines[:i]))
+    return lines[k + 1:]
+
+
+def test_training_loop_and_ppo_update_are_yahmp_ppo_outside_marked_blocks():
+    """The teacher-student trainer's storage, rollout, learning and logging loop (train_stage) and its ppo_update
+    are yahmp_ppo.py's main loop and ppo_update, except inside `# TEACHER-STUDENT` ... `# end TEACHER-STUDENT`."""
+    p_src, t_src = inspect.getsource(P.main), inspect.getsource(TS.train_stage)
+    start, end = "    # ---- storage (all on the device) ----", "        bench.report(device, world_size)"
+    assert_differs_only_in_marked_blocks(_region(p_src, start, end), _region(t_src, start, end), "training loop")
+    assert_differs_only_in_marked_blocks(_body(P.ppo_update), _body(TS.ppo_update), "ppo_update")
+    for name in ["Timer", "Benchmark", "behaviour_statistics", "ppo_loss", "compute_gae"]:
+        assert inspect.getsource(getattr(P, name)) == inspect.getsource(getattr(TS, name)), name
+
+
+def test_marked_block_check_catches_an_uncopied_change():
+    """The check itself: a line changed in yahmp_ppo.py but not in the copy fails, as does a missing line."""
+    ppo = ["a", "b", "c"]
+    assert_differs_only_in_marked_blocks(ppo, ["a", "# TEACHER-STUDENT", "x", "# end TEACHER-STUDENT", "c"], "ok")
+    with pytest.raises(AssertionError, match="outside a marked block"):
+        assert_differs_only_in_marked_blocks(ppo, ["a", "B", "c"], "changed")
+    with pytest.raises(AssertionError, match="missing from the copy"):
+        assert_differs_only_in_marked_blocks(ppo, ["a", "c"], "missing")
