@@ -25,6 +25,7 @@ import math
 import os
 import signal
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -87,6 +88,9 @@ class Args:
     sim_remote: tuple[str, ...] = ()
     """--sim-robot-node: scripted wireless-remote presses BUTTONS@T (held 0.2 s, T s after the first LowCmd), e.g.
     A@4 select@9: exercises --start and --estop over ROS 2"""
+    sim_bad_crc: tuple[str, ...] = ()
+    """--sim-robot-node: time windows T0-T1 (s after the first LowCmd) in which every LowState has a wrong CRC,
+    e.g. 4-4.05: exercises --bad-crc-limit over ROS 2"""
     sim_duration: Optional[float] = None
     """--sim-robot-node: exit after this many seconds (None: until SIGINT/SIGTERM)"""
     realtime: bool = True
@@ -124,8 +128,16 @@ class Args:
     limit_margin: float = 1.0
     """damping when a joint target leaves the joint range by more than this (rad); inside it targets are clipped
     (the released policy's residual targets reach 0.6 rad beyond the ankle-pitch limit in normal tracking)"""
+    bad_crc_limit: int = 5
+    """a /lowstate message whose CRC is wrong is dropped and counted; this many in a row -> damping (0: no CRC
+    check, for bridges that do not fill it)"""
+    rt_priority: int = 80
+    """SCHED_FIFO priority (1-99) of the ROS modes (control loop, stale-/lowstate watchdog, DDS thread), so that a
+    busy laptop cannot delay the safety stop; where not permitted: nice -10, else normal priority with a warning.
+    0: leave the scheduler alone"""
     log: Optional[str] = None
-    """write a 50 Hz log (.npz: t, state, q, qd, tau_est, targets, kp, kd, reference, action, compute time)"""
+    """write a 50 Hz log (.npz: t, state, q, qd, tau_est, targets, kp, kd, reference, action, compute time);
+    checked writable at start-up, written atomically at exit"""
 
 
 # ======================================================================================================
@@ -353,9 +365,17 @@ class Policy:
             raise SystemExit(f"error: {path}: cannot read checkpoint ({type(e).__name__}: {e})")
         if not isinstance(ckpt, dict) or ckpt.get("format") != "yahmp-1":
             raise SystemExit(f"error: {path}: not a yahmp-1 checkpoint")
-        meta = dict(ckpt["meta"])
+        meta = dict(ckpt.get("meta") or {})
+        need = {"joint_names", "physics_dt", "control_dt", "kp", "kd", "action_scale", "default_joint_pos",
+                "residual", "ref_vel", "history", "block_dim", "obs_dim"}
+        if need - set(meta):
+            raise SystemExit(f"error: {path}: the checkpoint meta lacks {sorted(need - set(meta))}")
         self.actor = Actor(meta["block_dim"], meta["history"])
-        self.actor.load_state_dict(ckpt["actor"])
+        try:
+            self.actor.load_state_dict(ckpt["actor"])
+        except (KeyError, RuntimeError, TypeError, AttributeError) as e:
+            raise SystemExit(f"error: {path}: the actor weights do not match the meta (history {meta['history']}, "
+                             f"block_dim {meta['block_dim']}): {str(e).strip().splitlines()[0]}") from None
         self.actor.eval()
         self.meta = meta
         self.engine = "torch"
@@ -363,7 +383,36 @@ class Policy:
     def _load_onnx(self, path: str, threads: int):
         import onnx
         import onnxruntime as ort
-        md = {p.key: p.value for p in onnx.load(path, load_external_data=False).metadata_props}
+        try:
+            md = {p.key: p.value for p in onnx.load(path, load_external_data=False).metadata_props}
+        except Exception as e:  # noqa: BLE001 (missing file, random bytes: protobuf's DecodeError)
+            raise SystemExit(f"error: {path}: not a readable ONNX model ({type(e).__name__}: "
+                             f"{str(e).strip()[:200]})") from None
+        if "yahmp_meta" not in md and ("joint_names" not in md or
+                                       not {"observation_terms_layout", "obs_layout"} & set(md)):
+            raise SystemExit(f"error: {path}: not a YAHMP policy (its metadata has no joint_names and "
+                             "observation_terms_layout)")
+        try:
+            meta = self._onnx_meta(path, md)
+        except (ValueError, KeyError, TypeError, IndexError, ZeroDivisionError) as e:
+            raise SystemExit(f"error: {path}: unreadable YAHMP metadata ({type(e).__name__}: {e})") from None
+        so = ort.SessionOptions()
+        so.intra_op_num_threads, so.inter_op_num_threads = max(1, threads), 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        try:
+            self.sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # noqa: BLE001
+            raise SystemExit(f"error: {path}: onnxruntime cannot load it ({str(e).strip()[:200]})") from None
+        shape = self.sess.get_inputs()[0].shape
+        if len(shape) != 2 or shape[1] != meta["obs_dim"]:
+            raise SystemExit(f"error: {path}: input shape {shape} does not match observation_dim {meta['obs_dim']}")
+        self.input_name = self.sess.get_inputs()[0].name
+        self.meta = meta
+        self.engine = "onnxruntime"
+
+    @staticmethod
+    def _onnx_meta(path: str, md: dict) -> dict:
+        """The loop's meta from metadata_props (the released policy's keys, or our --export-onnx's)."""
 
         def floats(*keys):
             for k in keys:
@@ -394,13 +443,7 @@ class Policy:
                     "control_dt": float(md.get("control_dt", CONTROL_DT))}
             if float(md.get("action_offset", "0") or 0) != 0:
                 raise SystemExit(f"error: {path}: non-zero action_offset is not supported")
-        so = ort.SessionOptions()
-        so.intra_op_num_threads, so.inter_op_num_threads = max(1, threads), 1
-        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        self.sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
-        self.input_name = self.sess.get_inputs()[0].name
-        self.meta = meta
-        self.engine = "onnxruntime"
+        return meta
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         if self.engine == "torch":
@@ -448,6 +491,12 @@ def load_clip(path: Path, model: mujoco.MjModel) -> dict:
     if missing:
         raise SystemExit(f"error: {path}: missing keys {missing}")
     body_names = [model.body(b).name for b in range(1, model.nbody)]
+    T, B = (len(d["joint_pos"]) if d["joint_pos"].ndim else 0), len(body_names)
+    for k in keys[3:]:
+        want = (T, 29) if k.startswith("joint") else (T, B, 4 if k == "body_quat_w" else 3)
+        if d[k].shape != want:
+            raise SystemExit(f"error: {path}: {k} has shape {d[k].shape}, expected {want} (29 joint_names, {B} "
+                             "body_names)")
     if [str(s) for s in d["joint_names"]] != JOINT_NAMES:
         raise SystemExit(f"error: {path}: joint_names differ from the model's")
     if [str(s) for s in d["body_names"]] != body_names:
@@ -460,6 +509,15 @@ def load_clip(path: Path, model: mujoco.MjModel) -> dict:
     clip = {k: np.asarray(v, np.float64) for k, v in clip.items()}
     if len(clip["joint_pos"]) < 1 or not all(np.isfinite(v).all() for v in clip.values()):
         raise SystemExit(f"error: {path}: empty clip or non-finite values")
+    # pelvis quaternion (w, x, y, z): a zero norm has no rotation; others are normalised
+    norm = np.linalg.norm(clip["root_quat"], axis=-1)
+    if (norm < 1e-6).any():
+        raise SystemExit(f"error: {path}: body_quat_w of the pelvis is zero at frame {int(np.argmax(norm < 1e-6))}")
+    if np.abs(norm - 1.0).max() > 1e-4:
+        t = int(np.argmax(np.abs(norm - 1.0)))
+        print(f"warning: {path}: the pelvis quaternion is not unit (norm {norm[t]:.4g} at frame {t}); normalised",
+              file=sys.stderr)
+        clip["root_quat"] = clip["root_quat"] / norm[:, None]
     clip["name"] = path.name
     return clip
 
@@ -620,6 +678,65 @@ def lowcmd_crc(cmd: dict) -> int:
     b = pack_lowcmd(cmd["mode_pr"], cmd["mode_machine"], cmd["mode"], cmd["q"], cmd["dq"], cmd["tau"], cmd["kp"],
                     cmd["kd"], cmd.get("reserve", (0, 0, 0, 0)), cmd.get("motor_reserve"))
     return int.from_bytes(b[1000:1004], "little")
+
+
+# unitree_hg LowState as the C struct the robot's CRC covers: unitree_sdk2's LowState_ (2092 bytes; the same layout
+# as unitree_sdk2_python's __packFmtHGLowState '<2I2B2xI' + '13fh2x' + 'B3x4f2hf7I' * 35 + '40B5I'). The G1
+# examples of unitree_sdk2 drop a state whose crc != crc32_core(&state, (sizeof(LowState_) >> 2) - 1).
+IMU_STATE_DTYPE = np.dtype({"names": ["quaternion", "gyroscope", "accelerometer", "rpy", "temperature"],
+                            "formats": [("<f4", (4,)), ("<f4", (3,)), ("<f4", (3,)), ("<f4", (3,)), "<i2"],
+                            "offsets": [0, 16, 28, 40, 52], "itemsize": 56})
+MOTOR_STATE_DTYPE = np.dtype({"names": ["mode", "q", "dq", "ddq", "tau_est", "temperature", "vol", "sensor",
+                                        "motorstate", "reserve"],
+                              "formats": ["u1", "<f4", "<f4", "<f4", "<f4", ("<i2", (2,)), "<f4", ("<u4", (2,)),
+                                          "<u4", ("<u4", (4,))],
+                              "offsets": [0, 4, 8, 12, 16, 20, 24, 28, 36, 40], "itemsize": 56})
+LOW_STATE_DTYPE = np.dtype({"names": ["version", "mode_pr", "mode_machine", "tick", "imu_state", "motor_state",
+                                      "wireless_remote", "reserve", "crc"],
+                            "formats": [("<u4", (2,)), "u1", "u1", "<u4", IMU_STATE_DTYPE,
+                                        (MOTOR_STATE_DTYPE, (NUM_MOTORS,)), ("u1", (40,)), ("<u4", (4,)), "<u4"],
+                            "offsets": [0, 8, 9, 12, 16, 72, 2032, 2072, 2088], "itemsize": 2092})
+_CRC_BITS: dict = {}
+
+
+def crc32_core_fast(words: np.ndarray) -> int:
+    """crc32_core (= CRC-32/MPEG-2 over the words' big-endian bytes) in a few numpy calls: the CRC is affine in the
+    data bits, crc = crc(zeros) ^ XOR of one 32-bit column per set bit; the columns are built once per length
+    (bit k from the end contributes T^k(poly), T = one register shift with feedback)."""
+    words = np.asarray(words, dtype="<u4")
+    n = 32 * len(words)
+    if n not in _CRC_BITS:
+        col, r = np.empty(n, np.uint32), 0x04C11DB7
+        for k in range(n - 1, -1, -1):
+            col[k] = r
+            r = ((r << 1) & 0xFFFFFFFF) ^ (0x04C11DB7 if r & 0x80000000 else 0)
+        init = 0xFFFFFFFF
+        for _ in range(n):
+            init = ((init << 1) & 0xFFFFFFFF) ^ (0x04C11DB7 if init & 0x80000000 else 0)
+        _CRC_BITS[n] = (col, init)
+    col, init = _CRC_BITS[n]
+    bits = np.unpackbits(words.astype(">u4").view(np.uint8)).view(bool)
+    return int(init ^ int(np.bitwise_xor.reduce(col[bits])))
+
+
+def lowstate_raw(msg) -> np.ndarray:
+    """A unitree_hg LowState message (rclpy, or any object with its fields) -> its C struct (LOW_STATE_DTYPE)."""
+    raw = np.zeros((), LOW_STATE_DTYPE)
+    raw["version"], raw["mode_pr"], raw["mode_machine"], raw["tick"] = msg.version, msg.mode_pr, msg.mode_machine, \
+        msg.tick
+    imu, ri = msg.imu_state, raw["imu_state"]
+    ri["quaternion"], ri["gyroscope"], ri["accelerometer"] = imu.quaternion, imu.gyroscope, imu.accelerometer
+    ri["rpy"], ri["temperature"] = imu.rpy, imu.temperature
+    ms = raw["motor_state"]
+    for i, m in enumerate(msg.motor_state):
+        ms[i] = (m.mode, m.q, m.dq, m.ddq, m.tau_est, m.temperature, m.vol, m.sensor, m.motorstate, m.reserve)
+    raw["wireless_remote"], raw["reserve"], raw["crc"] = msg.wireless_remote, msg.reserve, msg.crc
+    return raw
+
+
+def lowstate_crc(raw: np.ndarray) -> int:
+    """The CRC the robot puts in LowState.crc: crc32_core over the first 522 words (everything but the crc)."""
+    return crc32_core_fast(np.frombuffer(raw.tobytes(), "<u4")[:522])
 
 
 REMOTE_BUTTONS = ["R1", "L1", "start", "select", "R2", "L2", "F1", "F2", "A", "B", "X", "Y",
@@ -901,7 +1018,8 @@ def lowcmd_msg_to_dict(msg) -> dict:
 
 
 class RosRobot:
-    """Deploy side: latest /lowstate (stored raw in the callback, converted at read time), /lowcmd publisher."""
+    """Deploy side: latest /lowstate with a right CRC (stored raw in the callback, converted at read time; a wrong
+    CRC is dropped and counted), /lowcmd publisher."""
 
     def __init__(self, args: Args):
         rclpy, QoSProfile, Rel, Hist, self.LowCmd, LowState = _ros_imports()
@@ -914,6 +1032,9 @@ class RosRobot:
         self._latest = None
         self._lock = threading.Lock()
         self.n_states = 0
+        self.check_crc = args.bad_crc_limit > 0
+        self.n_bad_crc, self.bad_crc_run = 0, 0  # dropped messages: in all, and in a row (reset by a good one)
+        self.write_lock = threading.Lock()  # the control loop and the watchdog both publish
         self.executor = rclpy.executors.SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self._spin, daemon=True)
@@ -927,9 +1048,15 @@ class RosRobot:
 
     def _on_state(self, msg):
         t = time.monotonic()
+        ok = not self.check_crc or lowstate_crc(lowstate_raw(msg)) == msg.crc
         with self._lock:
-            self._latest = (t, msg)
-            self.n_states += 1
+            if ok:
+                self._latest = (t, msg)
+                self.n_states += 1
+                self.bad_crc_run = 0
+            else:
+                self.n_bad_crc += 1
+                self.bad_crc_run += 1
 
     def last_state_time(self) -> float:
         with self._lock:
@@ -959,7 +1086,8 @@ class RosRobot:
             mc.mode, mc.q, mc.dq = int(mode[i]), float(full["q"][i]), float(full["dq"][i])
             mc.tau, mc.kp, mc.kd = float(full["tau"][i]), float(full["kp"][i]), float(full["kd"][i])
         msg.crc = lowcmd_crc(full)
-        self.pub.publish(msg)
+        with self.write_lock:
+            self.pub.publish(msg)
 
     def close(self):
         try:
@@ -975,6 +1103,7 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
     CRC is right (like the robot, a bad CRC is ignored), step, publish LowState (IMU quaternion w,x,y,z and gyro of
     the pelvis IMU, accelerometer, rpy, motor q/dq/tau_est for 0..28, mode_machine, tick in ms)."""
     rclpy, QoSProfile, Rel, Hist, LowCmd, LowState = _ros_imports()
+    print(f"[sim-robot] priority: {realtime_priority(args.rt_priority, 'sim-robot')}", flush=True)
     root_pos = anchor["root_pos"] if anchor else (0.0, 0.0, 0.793)
     root_quat = anchor["root_quat"] if anchor else (1.0, 0.0, 0.0, 0.0)
     sim = SimRobot(args.scene, args.sim_pd, root_pos, root_quat, DEFAULT_JOINT_POS, band=args.sim_band)
@@ -1007,6 +1136,7 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
         signal.signal(sig, lambda *_: stop.set())
     print(f"[sim-robot] publishing {args.lowstate_topic} every {PHYSICS_DT * 1000:.0f} ms, listening on "
           f"{args.lowcmd_topic}", flush=True)
+    bad_crc = [tuple(float(x) for x in w.split("-", 1)) for w in args.sim_bad_crc]
     presses = []
     for item in args.sim_remote:
         combo, _, at = item.partition("@")
@@ -1042,6 +1172,9 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
         for i in range(NUM_JOINTS):
             ms = msg.motor_state[i]
             ms.mode, ms.q, ms.dq, ms.tau_est = 1, float(st["q"][i]), float(st["dq"][i]), float(st["tau_est"][i])
+        msg.crc = lowstate_crc(lowstate_raw(msg))  # like the robot
+        if t_first is not None and any(a <= time.monotonic() - t_first < b for a, b in bad_crc):
+            msg.crc ^= 1  # --sim-bad-crc: a corrupted message
         pub.publish(msg)
         if args.sim_duration is not None and time.monotonic() - t0 >= args.sim_duration:
             break
@@ -1053,7 +1186,7 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
             next_t = time.monotonic()  # fell far behind: resynchronise instead of bursting
     if args.sim_log:
         with lock:
-            np.savez(args.sim_log, **{k: np.asarray(v) for k, v in rec.items()})
+            save_npz(args.sim_log, {k: np.asarray(v) for k, v in rec.items()})
     n = len(rec["t"])
     print(f"[sim-robot] received {n} LowCmd, {n - int(np.sum(rec['crc_ok']))} with a bad CRC", flush=True)
     ex.shutdown(timeout_sec=0.5)
@@ -1094,8 +1227,107 @@ class Viewer:
 
 
 # ======================================================================================================
-# MAIN LOOP
+# MAIN LOOP: real-time priority, the stale-/lowstate watchdog, outputs
 # ======================================================================================================
+def realtime_priority(priority: int, who: str) -> str:
+    """SCHED_FIFO for this thread and the threads it starts later (Linux, root or CAP_SYS_NICE / rtprio limit);
+    else nice -10; else nothing, with a warning. Returns what was set."""
+    if priority <= 0:
+        return "normal (--rt-priority 0)"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority, 99)))
+        return f"SCHED_FIFO {min(priority, 99)}"
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, -10)
+        got = "nice -10"
+    except (AttributeError, OSError):
+        got = "normal"
+    print(f"[{who}] warning: SCHED_FIFO not permitted (run as root, or allow rtprio in /etc/security/limits.conf); "
+          f"{got} priority: a loaded CPU can delay the control loop and the stale-/lowstate stop", file=sys.stderr,
+          flush=True)
+    return got
+
+
+class Watchdog:
+    """The stale-/lowstate safety stop, in its own thread: sleeps until the latest good LowState is --stale-ms old
+    (at most 5 ms at a time), then latches damping and sends it at once, whatever the control loop is doing. The
+    loop holds `lock` while it reads the state, ticks and writes, so the two never interleave."""
+
+    def __init__(self, args: Args, ctl: "Controller", robot, lock: threading.Lock):
+        self.args, self.ctl, self.robot, self.lock = args, ctl, robot, lock
+        self.stale_s = args.stale_ms / 1000.0
+        self.stop = threading.Event()
+        self.fired_at = None  # monotonic time of the stop it sent, and the age of the state then
+        self.age = None
+        self.thread = threading.Thread(target=self._run, name="yahmp-watchdog", daemon=True)
+
+    def start(self):
+        self.thread.start()
+        return self
+
+    def _run(self):
+        ctl, robot, stale_s = self.ctl, self.robot, self.stale_s
+        while not self.stop.is_set():
+            if ctl.mode in ("wait", "damping"):  # nothing to stop: the loop does not command a robot not heard
+                time.sleep(0.005)
+                continue
+            deadline = robot.last_state_time() + stale_s
+            now = time.monotonic()
+            if now < deadline:
+                time.sleep(min(deadline - now, 0.005))
+                continue
+            with self.lock:
+                if ctl.mode in ("wait", "damping") or time.monotonic() < robot.last_state_time() + stale_s:
+                    continue  # the loop got there first, or a state just came
+                now = time.monotonic()
+                st = robot.read()
+                self.age = now - (st["t"] if st is not None else -math.inf)
+                ctl.fault(now, f"/lowstate stale ({self.age * 1000:.0f} ms, watchdog)")
+                if st is not None:
+                    robot.write(ctl.damping_cmd(st))
+                self.fired_at = now
+
+
+def check_output(path: str, what: str) -> Path:
+    """Stop now (before the robot moves) unless a file can be created beside `path`: a probe file in the nearest
+    existing folder above it."""
+    p = Path(path).absolute()
+    if p.is_dir():
+        raise SystemExit(f"error: {path}: is a folder; {what} takes a file name")
+    base = p.parent
+    while not base.exists():
+        base = base.parent
+    try:
+        if not base.is_dir():
+            raise NotADirectoryError(f"{base} is not a folder")
+        fd, probe = tempfile.mkstemp(prefix=".yahmp-probe-", dir=base)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise SystemExit(f"error: {path}: cannot write the {what} ({e.strerror or e})") from None
+    return p
+
+
+def save_npz(path: str, arrays: dict):
+    """np.savez atomically (a temporary file in the same folder, fsync, os.replace); `.npz` added like np.savez."""
+    p = Path(path if str(path).endswith(".npz") else f"{path}.npz")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, p)
+    except OSError as e:
+        raise SystemExit(f"error: {p}: cannot write the log ({e.strerror or e})") from None
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
 def summarize(ctl: Controller, periods: list[float], overruns: int, ticks: int) -> dict:
     c = np.asarray(ctl.compute_s) * 1000
     p = np.asarray(periods) * 1000
@@ -1122,6 +1354,8 @@ def main(args: Args, robot=None) -> dict:
     if not clips:
         raise SystemExit("error: --motion matched no clip")
     policy = Policy(args, model)
+    if args.log:  # before the robot moves: a log that cannot be written fails now, not at exit
+        check_output(args.log, "log")
     player = ReferencePlayer(clips, loop=args.loop, blend_s=args.blend_s, end=args.end,
                              wrist_zero=args.wrist_ref == "zero", q_nom=policy.meta["default_joint_pos"])
     ctl = Controller(args, policy, player, model.jnt_range[1:].copy())
@@ -1137,7 +1371,11 @@ def main(args: Args, robot=None) -> dict:
                        band=args.sim_band)
         viewer = Viewer(sim) if args.viewer else None
     elif robot is None:
+        print(f"[deploy] priority: {realtime_priority(args.rt_priority, 'deploy')}", flush=True)  # threads inherit
         robot = RosRobot(args)
+    loop_lock = threading.Lock()
+    watchdog = Watchdog(args, ctl, robot, loop_lock).start() if hasattr(robot, "last_state_time") else None
+    crc_limit = args.bad_crc_limit if hasattr(robot, "bad_crc_run") else 0
 
     def on_signal(signum, frame):
         if ctl.stop_request:  # second Ctrl-C: leave now
@@ -1164,19 +1402,22 @@ def main(args: Args, robot=None) -> dict:
             if prev_wall is not None:
                 periods.append(now_wall - prev_wall)
             prev_wall = now_wall
-            if sim is not None:
-                now = ticks * CONTROL_DT
-                st = sim.low_state(now)
-            else:
-                now = now_wall
-                st = robot.read()
-            was_policy = ctl.mode in ("policy", "end")
-            cmd = ctl.tick(st, now)
-            if cmd is not None:
+            with loop_lock:  # the watchdog thread does not interleave with a tick
                 if sim is not None:
-                    sim.apply_command(cmd)
+                    now = ticks * CONTROL_DT
+                    st = sim.low_state(now)
                 else:
-                    robot.write(cmd)
+                    now = now_wall
+                    st = robot.read()
+                if crc_limit and robot.bad_crc_run >= crc_limit:
+                    ctl.fault(now, f"{robot.bad_crc_run} /lowstate messages in a row with a wrong CRC")
+                was_policy = ctl.mode in ("policy", "end")
+                cmd = ctl.tick(st, now)
+                if cmd is not None:
+                    if sim is not None:
+                        sim.apply_command(cmd)
+                    else:
+                        robot.write(cmd)
             if sim is not None and sim.band and ctl.mode == "policy":
                 sim.release_band()
             # ---- log (50 Hz) ----
@@ -1226,13 +1467,18 @@ def main(args: Args, robot=None) -> dict:
         if robot is not None and st is not None:
             robot.write(ctl.damping_cmd(st))
     finally:
+        if watchdog is not None:
+            watchdog.stop.set()
+            watchdog.thread.join(1.0)
         if robot is not None and hasattr(robot, "close"):
             robot.close()
     stats = summarize(ctl, periods if paced else [], overruns, ticks)
+    if hasattr(robot, "n_bad_crc"):
+        stats["bad_crc"] = robot.n_bad_crc  # /lowstate messages dropped for a wrong CRC
     if args.log:
         arrays = {k: np.asarray(v) for k, v in log.items()}
-        np.savez(args.log, **arrays, events=json.dumps(ctl.events), stats=json.dumps(stats),
-                 joint_names=np.array(JOINT_NAMES), states=np.array(STATES))
+        save_npz(args.log, dict(arrays, events=json.dumps(ctl.events), stats=json.dumps(stats),
+                                joint_names=np.array(JOINT_NAMES), states=np.array(STATES)))
     print("[deploy] " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in stats.items()),
           flush=True)
     stats["exit_reason"] = ctl.reason

@@ -58,7 +58,10 @@ class Args:
     device: str = ""
     """Warp/torch device for --sim warp (`cuda` or `cpu`; default cuda if available)"""
     out: str = "runs/eval"
-    """output folder: tables, summary.json, per-clip CSV, figures, videos"""
+    """output folder: tables, summary.json, per-clip CSV, figures, videos (written into a temporary folder beside
+    it, then renamed: an interrupted evaluation leaves no partial folder)"""
+    overwrite: bool = False
+    """replace an existing, non-empty --out folder"""
     wrist_ref: str = "recorded"
     """`recorded` or `zero`: set the 6 wrist joints of the reference to 0 (command, residual base, start state and the reference bodies used by the metrics); issue 10. One value, or one per policy (comma-separated) to compare both in one table"""
     max_seconds: float = 0.0
@@ -252,10 +255,26 @@ def load_clip(path, body_names: list[str]) -> dict:
     if abs(float(z["fps"]) - 50.0) > 1e-6:
         raise EvalError(f"{path}: fps {float(z['fps'])} != 50")
     clip = {k: np.asarray(z[k], dtype=np.float64) for k in keys[3:]}
-    T = len(clip["joint_pos"])
+    T = len(clip["joint_pos"]) if clip["joint_pos"].ndim else 0
+    if T < 2:
+        raise EvalError(f"{path}: {T} frame(s): a clip needs at least 2 (one control step)")
+    B = len(body_names)
     for k, v in clip.items():
-        if len(v) != T or not np.all(np.isfinite(v)):
-            raise EvalError(f"{path}: {k} has {'a wrong length' if len(v) != T else 'non-finite values'}")
+        want = (T, 29) if k.startswith("joint") else (T, B, 4 if k == "body_quat_w" else 3)
+        if v.shape != want:
+            raise EvalError(f"{path}: {k} has shape {v.shape}, expected {want} (29 joint_names, {B} body_names)")
+        if not np.all(np.isfinite(v)):
+            raise EvalError(f"{path}: {k} has non-finite values")
+    # quaternions (w, x, y, z): a zero norm has no rotation; others are normalised (float32 storage is within 1e-5)
+    norm = np.linalg.norm(clip["body_quat_w"], axis=-1)  # (T, B)
+    if (norm < 1e-6).any():
+        t, b = np.argwhere(norm < 1e-6)[0]
+        raise EvalError(f"{path}: body_quat_w is zero at frame {t} ({body_names[b]})")
+    if np.abs(norm - 1.0).max() > 1e-4:
+        t, b = np.unravel_index(np.argmax(np.abs(norm - 1.0)), norm.shape)
+        print(f"warning: {path}: body_quat_w is not unit (norm {norm[t, b]:.4g} at frame {t}, {body_names[b]}); "
+              "normalised", file=sys.stderr)
+        clip["body_quat_w"] = clip["body_quat_w"] / norm[..., None]
     clip["name"] = Path(path).stem
     return clip
 
@@ -315,9 +334,11 @@ def proprioception(qpos, qvel, last_action, q_nom) -> np.ndarray:
 def obs_layout(ref_vel: bool, history: int) -> dict:
     c = 64 if ref_vel else 35
     b = c + 93
-    return {"command": [0, c], "base_ang_vel": [c, c + 3], "projected_gravity": [c + 3, c + 6],
-            "joint_pos": [c + 6, c + 35], "joint_vel": [c + 35, c + 64], "actions": [c + 64, b],
-            "history": [b, b * (1 + history)]}
+    layout = {"command": [0, c], "base_ang_vel": [c, c + 3], "projected_gravity": [c + 3, c + 6],
+              "joint_pos": [c + 6, c + 35], "joint_vel": [c + 35, c + 64], "actions": [c + 64, b]}
+    if history > 0:  # yahmp_ppo.py leaves the entry out at H = 0
+        layout["history"] = [b, b * (1 + history)]
+    return layout
 
 
 class History:
@@ -419,11 +440,19 @@ class TorchPolicy:
             raise EvalError(f"{path}: cannot load checkpoint ({e})")
         if not isinstance(ck, dict) or ck.get("format") != "yahmp-1":
             raise EvalError(f"{path}: not a yahmp-1 checkpoint")
-        meta = dict(ck["meta"])
+        meta = dict(ck.get("meta") or {})
+        need = {"joint_names", "physics_dt", "control_dt", "ref_vel", "history", "obs_layout", "block_dim", "kp", "kd",
+                "action_scale", "effort_limit", "default_joint_pos", "residual"}
+        if need - set(meta):
+            raise EvalError(f"{path}: the checkpoint meta lacks {sorted(need - set(meta))}")
         check_meta(meta, path)
         self.meta = meta
         self.actor = Actor(meta["block_dim"], meta["history"])
-        self.actor.load_state_dict(ck["actor"])
+        try:
+            self.actor.load_state_dict(ck["actor"])
+        except (KeyError, RuntimeError, TypeError, AttributeError) as e:
+            raise EvalError(f"{path}: the actor weights do not match the meta (history {meta['history']}, block_dim "
+                            f"{meta['block_dim']}): {str(e).strip().splitlines()[0]}") from None
         self.actor.eval()
         self.device = "cpu"
 
@@ -440,12 +469,26 @@ class TorchPolicy:
 def onnx_meta(path: str) -> dict:
     """The released policy's metadata_props as a SPEC-style meta dict (effort limits from the motor table)."""
     import onnx
-    md = {p.key: p.value for p in onnx.load(path, load_external_data=False).metadata_props}
+    try:
+        md = {p.key: p.value for p in onnx.load(path, load_external_data=False).metadata_props}
+    except Exception as e:  # noqa: BLE001 (missing file, random bytes: protobuf's DecodeError)
+        raise EvalError(f"{path}: not a readable ONNX model ({type(e).__name__}: {str(e).strip()[:200]})") from None
+    need = {"observation_terms_layout", "joint_names", "body_names", "anchor_body_name", "physics_dt", "control_dt",
+            "joint_stiffness", "joint_damping", "action_scale", "default_joint_pos", "observation_dim"}
+    if need - set(md):
+        raise EvalError(f"{path}: not a YAHMP policy: its metadata lacks {sorted(need - set(md))}")
+    try:
+        return _onnx_meta(path, md)
+    except (ValueError, KeyError, TypeError, IndexError, ZeroDivisionError) as e:
+        raise EvalError(f"{path}: unreadable YAHMP metadata ({type(e).__name__}: {e})") from None
+
+
+def _onnx_meta(path: str, md: dict) -> dict:
     floats = lambda k: [float(x) for x in md[k].strip(",").split(",")]  # noqa: E731
     layout = {t["name"]: list(t["slice"]) for t in json.loads(md["observation_terms_layout"])}
     cmd = int(md.get("motion_command_dim", layout["command"][1]))
     hist = (layout["history"][1] - layout["history"][0]) // layout["history"][0] if "history" in layout else 0
-    if md.get("action_semantics") not in ("residual_joint_position", "joint_position"):
+    if md.get("action_semantics") not in ("residual_joint_position", "joint_position", "default_offset_joint_position"):
         raise EvalError(f"{path}: unknown action_semantics {md.get('action_semantics')}")
     if float(md.get("action_offset", 0) or 0) != 0.0:
         raise EvalError(f"{path}: action_offset != 0 is not supported")
@@ -453,10 +496,11 @@ def onnx_meta(path: str) -> dict:
             "anchor_body": md["anchor_body_name"], "physics_dt": float(md["physics_dt"]),
             "control_dt": float(md["control_dt"]), "decimation": round(float(md["control_dt"]) / float(md["physics_dt"])),
             "kp": floats("joint_stiffness"), "kd": floats("joint_damping"), "action_scale": floats("action_scale"),
-            "effort_limit": list(mechanics_gains()[3]), "default_joint_pos": floats("default_joint_pos"),
+            "effort_limit": floats("effort_limit") if "effort_limit" in md else list(mechanics_gains()[3]),
+            "default_joint_pos": floats("default_joint_pos"),
             "residual": md["action_semantics"] == "residual_joint_position", "ref_vel": cmd == 64, "history": hist,
             "command_dim": cmd, "block_dim": layout["command"][1] + 93 if "actions" in layout else None,
-            "obs_dim": int(md["observation_dim"]), "obs_layout": layout, "actuation": "mechanics",
+            "obs_dim": int(md["observation_dim"]), "obs_layout": layout, "actuation": md.get("actuation", "mechanics"),
             "motion_command_class": md.get("motion_command_class", "")}
 
 
@@ -468,7 +512,13 @@ class OnnxPolicy:
         self.meta = onnx_meta(path)
         check_meta(self.meta, path)
         so = ort.SessionOptions(); so.intra_op_num_threads = 1; so.inter_op_num_threads = 1
-        self.sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        try:
+            self.sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # noqa: BLE001
+            raise EvalError(f"{path}: onnxruntime cannot load it ({str(e).strip()[:200]})") from None
+        shape = self.sess.get_inputs()[0].shape
+        if len(shape) != 2 or shape[1] != self.meta["obs_dim"]:
+            raise EvalError(f"{path}: input shape {shape} does not match observation_dim {self.meta['obs_dim']}")
         self.inp = self.sess.get_inputs()[0].name
         self.batch1 = self.sess.get_inputs()[0].shape[0] == 1
 
@@ -1169,6 +1219,37 @@ def write_video(m: mujoco.MjModel, out: Path, r: dict, name: str, fps: int = 25,
 # ----------------------------------------------------------------------------------------------------------
 # main
 # ----------------------------------------------------------------------------------------------------------
+def open_staging(out: Path) -> Path:
+    """An empty temporary folder beside `out` (same file system, so the final rename is atomic)."""
+    import atexit
+    import shutil
+    import tempfile
+    base = out.absolute().parent
+    try:
+        base.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=base))
+    except OSError as e:
+        raise EvalError(f"{out}: cannot write the output folder ({e.strerror or e})") from None
+    atexit.register(shutil.rmtree, staging, True)  # an evaluation that fails leaves no half-written folder
+    return staging
+
+
+def publish_staging(staging: Path, out: Path) -> Path:
+    """Rename the finished staging folder to `out`; an existing `out` (--overwrite) is moved aside first and
+    removed after the rename."""
+    import shutil
+    old = None
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        old = staging.with_name(staging.name[:-4] + ".old")
+        os.replace(out, old)
+    elif out.is_dir():
+        out.rmdir()
+    os.replace(staging, out)
+    if old is not None:
+        shutil.rmtree(old) if old.is_dir() else old.unlink()
+    return out
+
+
 def _merge_repeated_flags(argv: list[str], flags=("--ckpt", "--onnx", "--video")) -> list[str]:
     """Accept `--ckpt A --ckpt B` as well as tyro's `--ckpt A B`."""
     vals = {f: [] for f in flags}; rest = []; cur = None
@@ -1206,7 +1287,10 @@ def main(args: Args) -> dict:
         load_clip(f, body_names)
     units = make_units(files, args.max_seconds, args.windows)
     cats = read_categories(args.categories)
-    out = Path(args.out); out.mkdir(parents=True, exist_ok=True)
+    out = Path(args.out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:
+        raise EvalError(f"{out} exists; pass --overwrite to replace it")
+    final, out = out, open_staging(out)  # everything is written into `out`, renamed to `final` at the end
     keep = set(args.video) | {args.trace_clip or units[0][0]}
     print(f"[eval] {len(policies)} policies x {len(units)} clips, sim={sim}, wrist_ref={args.wrist_ref}")
     t0 = time.time()
@@ -1242,8 +1326,9 @@ def main(args: Args) -> dict:
         if r is None:
             print(f"[eval] video: clip {clip} not found or invalid", file=sys.stderr)
             continue
-        print(f"[eval] video: {write_video(m, out, r, names[0], args.video_fps, args.video_size)}")
+        print(f"[eval] video: {final / write_video(m, out, r, names[0], args.video_fps, args.video_size).name}")
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    out = publish_staging(out, final)
     print((out / "table.md").read_text())
     for n, s in zip(names, summaries):
         print(f"[eval] {n}: success {s['successes']}/{s['valid']} ({100 * s['success_rate']:.1f}%), completion "

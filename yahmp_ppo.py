@@ -21,6 +21,7 @@ import json
 import math
 import os
 import random
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,7 +68,8 @@ class Args:
     run_dir: Optional[str] = None
     """output directory (tensorboard events, checkpoints, clip statistics); default runs/<timestamp>"""
     overwrite: bool = False
-    """allow writing into an existing run directory"""
+    """allow writing into an existing run directory (a resume into another folder than the checkpoint's) and
+    replacing an existing .onnx with --export-onnx"""
     save_every: int = 500
     """write checkpoint.pt (and clip_stats.csv) every this many iterations, and at the end"""
     resume: Optional[str] = None
@@ -340,14 +342,28 @@ def load_clip(path: Path, body_names: list[str]) -> dict[str, np.ndarray]:
         if list(z["body_names"]) != body_names:
             fail("body_names differ from the model's")
         out = {k: np.asarray(z[k], dtype=np.float32) for k in keys[3:]}
-    T = out["joint_pos"].shape[0]
+    T = out["joint_pos"].shape[0] if out["joint_pos"].ndim else 0
     if T < 2:
         fail("fewer than 2 frames")
+    B = len(body_names)
     for k, v in out.items():
-        if v.shape[0] != T:
-            fail(f"{k} has {v.shape[0]} frames, joint_pos has {T}")
+        if v.ndim == 0 or v.shape[0] != T:
+            fail(f"{k} has {v.shape[0] if v.ndim else 0} frames, joint_pos has {T}")
+        want = (T, 29) if k.startswith("joint") else (T, B, 4 if k == "body_quat_w" else 3)
+        if v.shape != want:
+            fail(f"{k} has shape {v.shape}, expected {want} ({len(JOINT_NAMES)} joint_names, {B} body_names)")
         if not np.isfinite(v).all():
             fail(f"{k} has non-finite values")
+    # quaternions (w, x, y, z): a zero norm has no rotation; others are normalised (float32 storage is within 1e-5)
+    norm = np.linalg.norm(out["body_quat_w"].astype(np.float64), axis=-1)  # (T, B)
+    if (norm < 1e-6).any():
+        t, b = np.argwhere(norm < 1e-6)[0]
+        fail(f"body_quat_w is zero at frame {t} ({body_names[b]})")
+    if np.abs(norm - 1.0).max() > 1e-4:
+        t, b = np.unravel_index(np.argmax(np.abs(norm - 1.0)), norm.shape)
+        print(f"warning: {path}: body_quat_w is not unit (norm {norm[t, b]:.4g} at frame {t}, {body_names[b]}); "
+              "normalised", flush=True)
+        out["body_quat_w"] = (out["body_quat_w"] / norm[..., None]).astype(np.float32)
     return out
 
 
@@ -1506,10 +1522,18 @@ def checkpoint_meta(args: Args) -> dict:
 
 
 def save_checkpoint(path: Path, payload: dict):
-    """Atomic: a temporary file in the same directory, then os.replace."""
+    """Atomic and durable: a temporary file in the same directory, fsync, then os.replace (a crash leaves the old
+    checkpoint or the new one, never a torn file; a stale .tmp of a killed run is removed when the run starts)."""
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
 
 
 def read_checkpoint(path: str) -> dict:
@@ -1523,48 +1547,99 @@ def read_checkpoint(path: str) -> dict:
     return ck
 
 
-def export_onnx(ckpt_path: str) -> Path:
+def export_onnx(ckpt_path: str, overwrite: bool = False) -> Path:
     """ONNX actor (normalizer + encoder + MLP mean), input `obs` [N, obs_dim], output `actions` [N, 29], with
-    metadata_props like the authors' released policy."""
+    metadata_props like the authors' released policy. Written atomically; an existing .onnx only with overwrite."""
     import onnx
     ck = read_checkpoint(ckpt_path)
-    meta = ck["meta"]
+    meta = ck.get("meta")
+    if not isinstance(meta, dict) or not {"block_dim", "history", "obs_dim", "obs_layout"} <= set(meta):
+        raise SystemExit(f"error: {ckpt_path}: the checkpoint has no actor meta (block_dim, history, obs_dim)")
     actor = Actor(meta["block_dim"], meta["history"])
-    actor.load_state_dict(ck["actor"])
+    try:
+        actor.load_state_dict(ck["actor"])
+    except (KeyError, RuntimeError, TypeError, AttributeError) as e:
+        raise SystemExit(f"error: {ckpt_path}: the actor weights do not match the meta (history {meta['history']}, "
+                         f"block_dim {meta['block_dim']}): {str(e).strip().splitlines()[0]}") from None
     actor.eval()
     out = Path(ckpt_path).with_suffix(".onnx")
-    dummy = torch.zeros(1, meta["obs_dim"])
-    torch.onnx.export(actor, (dummy,), str(out), input_names=["obs"], output_names=["actions"],
-                      dynamic_axes={"obs": {0: "batch"}, "actions": {0: "batch"}}, opset_version=18, dynamo=False)
-    model = onnx.load(str(out))
-    csv_ = lambda xs: ",".join(repr(float(x)) if not isinstance(x, str) else x for x in xs)  # noqa: E731
-    layout = [{"name": k, "shape": [hi - lo], "flat_dim": hi - lo, "slice": [lo, hi], "history_length": 0,
-               "flatten_history_dim": True} for k, (lo, hi) in meta["obs_layout"].items()]
-    props = {"physics_dt": str(meta["physics_dt"]), "control_dt": str(meta["control_dt"]),
-             "joint_names": ",".join(meta["joint_names"]), "joint_stiffness": csv_(meta["kp"]),
-             "joint_damping": csv_(meta["kd"]), "default_joint_pos": csv_(meta["default_joint_pos"]),
-             "action_semantics": "residual_joint_position" if meta["residual"] else "default_offset_joint_position",
-             "action_dim": "29", "action_target_names": ",".join(meta["joint_names"]),
-             "action_scale": csv_(meta["action_scale"]), "action_offset": "0.0", "observation_group": "actor",
-             "observation_dim": str(meta["obs_dim"]), "observation_terms_layout": json.dumps(layout),
-             "motion_command_class":
-                 "JointRefAnchorRpMotionCommand" if meta["ref_vel"] else "JointPosAnchorRpMotionCommand",
-             "motion_command_dim": str(meta["command_dim"]), "anchor_body_name": "pelvis",
-             "body_names": ",".join(meta["tracked_bodies"]), "root_body_name": "pelvis",
-             "effort_limit": csv_(meta["effort_limit"]), "history_length": str(meta["history"]),
-             "actuation": meta["actuation"], "format": ck.get("format", "yahmp-1")}
-    del model.metadata_props[:]
-    for k, v in props.items():
-        p = model.metadata_props.add()
-        p.key, p.value = k, v
-    onnx.save(model, str(out))
+    if out.exists() and not overwrite:
+        raise SystemExit(f"error: {out} exists; pass --overwrite to replace it")
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    try:
+        dummy = torch.zeros(1, meta["obs_dim"])
+        torch.onnx.export(actor, (dummy,), str(tmp), input_names=["obs"], output_names=["actions"],
+                          dynamic_axes={"obs": {0: "batch"}, "actions": {0: "batch"}}, opset_version=18, dynamo=False)
+        model = onnx.load(str(tmp))
+        csv_ = lambda xs: ",".join(repr(float(x)) if not isinstance(x, str) else x for x in xs)  # noqa: E731
+        layout = [{"name": k, "shape": [hi - lo], "flat_dim": hi - lo, "slice": [lo, hi], "history_length": 0,
+                   "flatten_history_dim": True} for k, (lo, hi) in meta["obs_layout"].items()]
+        props = {"physics_dt": str(meta["physics_dt"]), "control_dt": str(meta["control_dt"]),
+                 "joint_names": ",".join(meta["joint_names"]), "joint_stiffness": csv_(meta["kp"]),
+                 "joint_damping": csv_(meta["kd"]), "default_joint_pos": csv_(meta["default_joint_pos"]),
+                 "action_semantics": "residual_joint_position" if meta["residual"] else "default_offset_joint_position",
+                 "action_dim": "29", "action_target_names": ",".join(meta["joint_names"]),
+                 "action_scale": csv_(meta["action_scale"]), "action_offset": "0.0", "observation_group": "actor",
+                 "observation_dim": str(meta["obs_dim"]), "observation_terms_layout": json.dumps(layout),
+                 "motion_command_class":
+                     "JointRefAnchorRpMotionCommand" if meta["ref_vel"] else "JointPosAnchorRpMotionCommand",
+                 "motion_command_dim": str(meta["command_dim"]), "anchor_body_name": "pelvis",
+                 "body_names": ",".join(meta["tracked_bodies"]), "root_body_name": "pelvis",
+                 "effort_limit": csv_(meta["effort_limit"]), "history_length": str(meta["history"]),
+                 "actuation": meta["actuation"], "format": ck.get("format", "yahmp-1")}
+        del model.metadata_props[:]
+        for k, v in props.items():
+            p = model.metadata_props.add()
+            p.key, p.value = k, v
+        onnx.save(model, str(tmp))
+        os.replace(tmp, out)
+    except OSError as e:
+        raise SystemExit(f"error: {out}: cannot write the ONNX file ({e.strerror or e})") from None
+    finally:
+        if tmp.exists():
+            tmp.unlink()
     return out
 
 
 # ======================================================================================================
 # MAIN: the training loop (CleanRL skeleton)
 # ======================================================================================================
+DESIGN_FLAGS = ("ref_vel", "history", "residual", "actuation", "hand_force")  # a resumed run keeps its own
+
+
+def check_writable(path: Path, what: str):
+    """Stop with `error: <path>: ...` unless a file can be created in the folder `path` (existing or to be made):
+    a probe file in its nearest existing ancestor, so a read-only place fails here, before any work."""
+    base = Path(path).absolute()
+    while not base.exists():
+        base = base.parent
+    try:
+        if not base.is_dir():
+            raise NotADirectoryError(f"{base} is not a folder")
+        fd, probe = tempfile.mkstemp(prefix=".yahmp-probe-", dir=base)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise SystemExit(f"error: {path}: cannot write the {what} ({e.strerror or e})") from None
+
+
+def write_atomic(path: Path, text: str):
+    """A temporary file in the same folder, fsync, then os.replace: readers never see a partial file."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
 def validate(args: Args):
+    if args.iterations < 1:
+        raise SystemExit(f"error: --iterations must be >= 1 (got {args.iterations})")
     if args.history != 0 and args.history < 4:
         raise SystemExit("error: --history must be 0 or >= 4 (the conv encoder needs 4 steps)")
     if args.num_envs < 1 or args.num_steps < 1 or args.num_minibatches < 1:
@@ -1596,7 +1671,7 @@ def set_rng_state(s: dict, device: torch.device):
 
 def main(args: Args):
     if args.export_onnx:
-        print(f"wrote {export_onnx(args.export_onnx)}")
+        print(f"wrote {export_onnx(args.export_onnx, args.overwrite)}")
         return
     validate(args)
 
@@ -1625,31 +1700,44 @@ def main(args: Args):
             raise SystemExit(f"error: {args.resume}: joint names or time steps differ from this model's")
         keep = {"resume", "device", "run_dir", "overwrite", "save_every", "log_every", "benchmark"}
         saved = ckpt["config"]
+        for k in DESIGN_FLAGS:  # a design flag on the command line must agree with the run's
+            given, default = getattr(args, k), getattr(Args, k)
+            if k in saved and given != default and given != saved[k]:
+                raise SystemExit(f"error: {args.resume}: --{k.replace('_', '-')} {given} differs from the checkpoint's "
+                                 f"{saved[k]}; a resumed run keeps its design (drop the flag, or start a new run)")
         cli_iterations = args.iterations
         for k, v in saved.items():  # the run continues with its own configuration
             if k not in keep and hasattr(args, k):
                 setattr(args, k, v)
         if cli_iterations != Args.iterations:  # --iterations on the command line: the new total
             args.iterations = cli_iterations
+        own_dir = Path(args.resume).resolve().parent
         if args.run_dir is None:
-            args.run_dir = str(Path(args.resume).resolve().parent)
-        args.overwrite = True
+            args.run_dir = str(own_dir)
+        if Path(args.run_dir).resolve() == own_dir:  # the run's own folder; another one only with --overwrite
+            args.overwrite = True
     run_dir = Path(args.run_dir or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
     is_main = rank == 0 and not args.benchmark
-    if is_main:
+    if is_main:  # checked now; the folder is made once the motions have loaded (a failed start leaves nothing)
         if run_dir.exists() and any(run_dir.iterdir()) and not args.overwrite:
             raise SystemExit(f"error: {run_dir} exists; pass --overwrite to write into it")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2))
-    seed_everything(args.seed + rank)
-
-    # ---- environment, agent, optimizer ----
-    t0 = time.time()
+        check_writable(run_dir, "run directory")
     if args.num_envs % world_size:
         raise SystemExit(f"error: --num-envs {args.num_envs} does not split over {world_size} ranks")
     if (args.num_envs // world_size * args.num_steps) % args.num_minibatches:
         raise SystemExit("error: each rank's num_envs x num_steps must be divisible by --num-minibatches")
+    seed_everything(args.seed + rank)
+
+    # ---- environment, agent, optimizer ----
+    t0 = time.time()
     env = TrackingEnv(dataclasses.replace(args, num_envs=args.num_envs // world_size))
+    if is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        stale = run_dir / "checkpoint.pt.tmp"
+        if stale.exists():  # left by a run killed while saving; checkpoint.pt itself is whole (os.replace)
+            stale.unlink()
+            print(f"removed {stale} (a checkpoint write that did not finish)", flush=True)
+        write_atomic(run_dir / "config.json", json.dumps(dataclasses.asdict(args), indent=2))
     if is_main:
         print(f"env: {env.N} worlds x {world_size} rank(s) on {args.device}, {env.lib.num_clips} clips "
               f"({env.lib.num_frames * CONTROL_DT:.0f} s), obs {env.obs_dim}, critic {env.critic_dim}, "
