@@ -20,6 +20,7 @@ import os
 import pickle
 import re
 import sys
+import tempfile
 import time
 import warnings
 from collections import defaultdict
@@ -421,6 +422,9 @@ def build_clip(raw: dict, fps_out: float = FPS) -> dict:
     """Raw clip -> YAHMP clip (SPEC "Motion clip format"): resampled to 50 Hz, FK on every frame, velocities by
     finite differences on the resampled frames."""
     root_pos, root_quat, joint_pos = resample(raw, fps_out)
+    if len(root_pos) < 2:  # no velocity, no control step: every consumer refuses it
+        raise ClipError(raw.get("path", "clip"), f"{len(raw['root_pos'])} source frame(s) give {len(root_pos)} frame "
+                                                 f"at {fps_out:g} Hz; a clip needs at least 2 (one control step)")
     body_pos, body_quat = forward_kinematics(root_pos, root_quat, joint_pos)
     dt = 1.0 / fps_out
     f32 = np.float32
@@ -479,9 +483,18 @@ def load_clip(path) -> dict:
             raise ClipError(path, f"'{k}' has shape {d[k].shape}, expected {shape}")
         if not np.isfinite(d[k]).all():
             raise ClipError(path, f"NaN or inf in '{k}'")
-    if T == 0:
-        raise ClipError(path, "zero-length clip (no frames)")
+    if T < 2:
+        raise ClipError(path, f"{T} frame(s): a clip needs at least 2 (one control step)")
     clip = {k: d[k].astype(np.float32) for k in shapes}
+    norm = np.linalg.norm(clip["body_quat_w"].astype(np.float64), axis=-1)  # (T, 30): w, x, y, z
+    if (norm < 1e-6).any():
+        t, b = np.argwhere(norm < 1e-6)[0]
+        raise ClipError(path, f"body_quat_w is zero at frame {t} ({BODY_NAMES[b]})")
+    if np.abs(norm - 1.0).max() > 1e-4:
+        t, b = np.unravel_index(np.argmax(np.abs(norm - 1.0)), norm.shape)
+        print(f"warning: {path}: body_quat_w is not unit (norm {norm[t, b]:.4g} at frame {t}, {BODY_NAMES[b]}); "
+              "normalised", file=sys.stderr)
+        clip["body_quat_w"] = (clip["body_quat_w"] / norm[..., None]).astype(np.float32)
     clip.update(fps=FPS, joint_names=list(JOINT_NAMES), body_names=list(BODY_NAMES), source=str(d["source"]))
     return clip
 
@@ -575,6 +588,8 @@ def clip_problems(raw: dict, limit_tol: float = 0.02, floor_tol: float = 0.02) -
     stats = {"fps": fps, "frames": T, "seconds": T / fps, "root_z": (float(z.min()), float(z.max())),
              "foot_z": float(foot_z.min())}  # fmt: skip
     problems = []
+    if T < 2:
+        problems.append(f"{T} frame(s) ({(T - 1) / fps if T else 0:g} s): nothing to track; convert refuses it")
     if raw["quat_norm_err"] > 1e-3:
         problems.append(f"non-unit root quaternion (max |norm - 1| = {raw['quat_norm_err']:.3g}); normalised")
     lo, hi = model.jnt_range[1:, 0], model.jnt_range[1:, 1]
@@ -606,6 +621,22 @@ def clip_problems(raw: dict, limit_tol: float = 0.02, floor_tol: float = 0.02) -
 # ------------------------------------------------------------------------------------------------------
 # Commands
 # ------------------------------------------------------------------------------------------------------
+def check_writable(out: Path):
+    """ClipError unless files can be created in the folder `out` (existing or to be made): a probe file in its
+    nearest existing ancestor, before any work."""
+    base = Path(out).absolute()
+    while not base.exists():
+        base = base.parent
+    try:
+        if not base.is_dir():
+            raise NotADirectoryError(f"{base} is not a folder")
+        fd, probe = tempfile.mkstemp(prefix=".yahmp-probe-", dir=base)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise ClipError(out, f"cannot write the output folder ({e.strerror or e})") from None
+
+
 def find_sources(paths, exclude: Optional[Path] = None) -> list[tuple[Path, Path]]:
     """(source file, output path relative to the output folder) for files, folders (recursive) and globs.
     Output name = source stem, sub-folders of a source folder kept; where two sources give the same name
@@ -666,6 +697,7 @@ def convert(srcs, out: Path, fps=None, isaac=False, trim=False, trim_window=5, w
     if not jobs:
         raise ClipError(" ".join(map(str, srcs)) or "convert", "no source file (.pkl, .csv, .npz) given or found")
     todo = [(s, d) for s, d in jobs if force or not (d.exists() and d.stat().st_mtime >= s.stat().st_mtime)]
+    check_writable(out)
     g1_model()  # loaded here (FK of the main process); each spawned worker loads its own copy
     opt = dict(fps=fps, isaac=isaac, trim=trim, trim_window=trim_window, compress=compress)
     workers = max(1, min(workers, len(todo)))
@@ -754,6 +786,7 @@ def split(path, test_fraction: float, seed: int, out: Optional[Path] = None) -> 
     train = sorted(clips[i] for i in perm[n_test:])
     path = Path(path)
     out = Path(out) if out is not None else (path if path.is_dir() else path.parent)
+    check_writable(out)
     out.mkdir(parents=True, exist_ok=True)
     for name, part in (("train", train), ("test", test)):
         lines = [f"# {name} clips of {path}: {len(part)} of {len(clips)}, test fraction {test_fraction}, seed {seed}"]
