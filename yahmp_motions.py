@@ -422,9 +422,6 @@ def build_clip(raw: dict, fps_out: float = FPS) -> dict:
     """Raw clip -> YAHMP clip (SPEC "Motion clip format"): resampled to 50 Hz, FK on every frame, velocities by
     finite differences on the resampled frames."""
     root_pos, root_quat, joint_pos = resample(raw, fps_out)
-    if len(root_pos) < 2:  # no velocity, no control step: every consumer refuses it
-        raise ClipError(raw.get("path", "clip"), f"{len(raw['root_pos'])} source frame(s) give {len(root_pos)} frame "
-                                                 f"at {fps_out:g} Hz; a clip needs at least 2 (one control step)")
     body_pos, body_quat = forward_kinematics(root_pos, root_quat, joint_pos)
     dt = 1.0 / fps_out
     f32 = np.float32
@@ -683,6 +680,9 @@ def _convert_one(job) -> tuple:
         if opt["trim"]:
             raw, note = trim_glitches(raw, opt["trim_window"])
         clip = build_clip(raw)
+        if len(clip["joint_pos"]) < 2:  # 0 s: no control step, every training/eval script refuses it
+            raise ClipError(src, f"{n_in} source frame(s) give {len(clip['joint_pos'])} frame at {FPS:g} Hz; a clip "
+                                 "needs at least 2 (one control step)")
         write_clip(dst, clip, opt["compress"])
         return str(src), str(dst), n_in, len(clip["joint_pos"]), note, None
     except ClipError as e:
