@@ -1234,6 +1234,7 @@ def realtime_priority(priority: int, who: str) -> str:
     else nice -10; else nothing, with a warning. Returns what was set."""
     if priority <= 0:
         return "normal (--rt-priority 0)"
+    sys.setswitchinterval(0.001)  # a thread waiting for the GIL (the watchdog) gets it within 1 ms, not 5
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority, 99)))
         return f"SCHED_FIFO {min(priority, 99)}"

@@ -20,6 +20,7 @@ import yahmp_eval as E
 import yahmp_motions as ym
 import yahmp_ppo as P
 import yahmp_teacher_student as TS
+from measure_watchdog import FakeRosRobot
 from test_deploy import make_checkpoint, synthetic_clip
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -300,57 +301,6 @@ def test_eval_out_is_atomic_and_not_overwritten(clip_dir, tmp_path):
 
 
 # ================================================================================================ deploy
-class FakeRosRobot:
-    """RosRobot's interface without ROS: a feeder thread stamps a fresh LowState every 2 ms until `stop_at` s
-    after the loop's first read (and marks the messages bad from `bad_from`); read/write/last_state_time/
-    bad_crc_run as RosRobot."""
-
-    def __init__(self, clip: Path, stop_at=np.inf, bad_from=np.inf):
-        c = np.load(clip)
-        self.q = c["joint_pos"][0].astype(np.float32)
-        self.quat = c["body_quat_w"][0, 0].astype(np.float32)
-        self.t0 = None  # the loop's first read
-        self.stop_at, self.bad_from = stop_at, bad_from
-        self.t_last, self.n_bad_crc, self.bad_crc_run, self.writes = -np.inf, 0, 0, []
-        self.lock = threading.Lock()
-        self.running = True
-        threading.Thread(target=self._feed, daemon=True).start()
-
-    def _feed(self):
-        while self.running:
-            now = time.monotonic()
-            rel = now - self.t0 if self.t0 is not None else -1.0
-            if rel >= self.stop_at:
-                break
-            with self.lock:
-                if rel >= self.bad_from:
-                    self.n_bad_crc += 1
-                    self.bad_crc_run += 1
-                else:
-                    self.t_last, self.bad_crc_run = now, 0
-            time.sleep(0.002)
-
-    def last_state_time(self):
-        with self.lock:
-            return self.t_last
-
-    def read(self):
-        with self.lock:
-            t = self.t_last
-            self.t0 = time.monotonic() if self.t0 is None else self.t0
-        if not np.isfinite(t):
-            return None
-        return {"t": t, "quat": self.quat, "gyro": np.zeros(3, np.float32), "q": self.q,
-                "dq": np.zeros(29, np.float32), "tau_est": np.zeros(29, np.float32), "mode_machine": 5,
-                "remote": np.zeros(40, np.uint8), "tick": 0}
-
-    def write(self, cmd):
-        self.writes.append((time.monotonic(), float(cmd["kp"][0])))
-
-    def close(self):
-        self.running = False
-
-
 def deploy_args(ckpt, clip, **kw):
     return D.Args(**{**dict(ckpt=str(ckpt), motion=(str(clip),), autostart=True, pre_damping_s=0.1, approach_s=0.1,
                             max_tilt_deg=180, limit_margin=10, exit_damping_s=0.1, wait_timeout_s=5.0,
