@@ -1244,6 +1244,9 @@ def publish_staging(staging: Path, out: Path) -> Path:
         os.replace(out, old)
     elif out.is_dir():
         out.rmdir()
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(staging, 0o777 & ~umask)  # mkdtemp makes it private; the result is a normal folder
     os.replace(staging, out)
     if old is not None:
         shutil.rmtree(old) if old.is_dir() else old.unlink()

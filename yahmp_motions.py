@@ -687,6 +687,8 @@ def _convert_one(job) -> tuple:
         return str(src), str(dst), n_in, len(clip["joint_pos"]), note, None
     except ClipError as e:
         return str(src), str(dst), 0, 0, None, e.problem
+    except OSError as e:  # the output (disk full, a folder turned read-only)
+        return str(src), str(dst), 0, 0, None, f"cannot write {dst} ({e.strerror or e})"
 
 
 def convert(srcs, out: Path, fps=None, isaac=False, trim=False, trim_window=5, workers=1, force=False,

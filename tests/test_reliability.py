@@ -206,8 +206,9 @@ def test_one_frame_clip(clip_dir, tmp_path):
     assert not list(tmp_path.glob("o/**/*.npz"))
     rows = ym.info([src])
     assert any("1 frame(s)" in p for p in rows[0]["problems"]), rows
+    z = np.load(clip_dir / "a.npz")
     one = edited_clip(clip_dir / "a.npz", tmp_path / "e1.npz",
-                      **{k: v[:1] for k, v in np.load(clip_dir / "a.npz").items() if k.endswith(("_pos", "_vel", "_w"))})
+                      **{k: z[k][:1] for k in z.files if k.endswith(("_pos", "_vel", "_w"))})
     with pytest.raises(E.EvalError, match=r"e1\.npz: 1 frame\(s\): a clip needs at least 2"):
         E.load_clip(one, BODY_NAMES)
 
