@@ -393,9 +393,10 @@ def test_bad_crc_is_dropped_counted_and_a_run_of_them_damps(clip_dir, tmp_path):
     assert (r.n_bad_crc, r.bad_crc_run) == (3, 0)
 
     robot = FakeRosRobot(clip_dir / "a.npz", bad_from=0.6)
-    stats = D.main(deploy_args(make_checkpoint(tmp_path / "r.pt"), clip_dir / "a.npz", bad_crc_limit=5), robot=robot)
+    stats = D.main(deploy_args(make_checkpoint(tmp_path / "r.pt"), clip_dir / "a.npz", bad_crc_limit=5,
+                               stale_ms=1000.0), robot=robot)  # this process is not real-time: no stale stop here
     robot.close()
     assert "/lowstate messages in a row with a wrong CRC" in stats["exit_reason"], stats["exit_reason"]
     assert stats["bad_crc"] >= 5
     t_damp = next(e["t"] for e in stats["events"] if e["state"] == "damping")
-    assert t_damp - (robot.t0 + 0.6) < 0.1  # well before the state would have gone stale by age (+0.1 s)
+    assert t_damp - (robot.t0 + 0.6) < 0.5  # 5 bad messages (10 ms) and the next tick, well before stale (1 s)
