@@ -735,7 +735,8 @@ def lowstate_raw(msg) -> np.ndarray:
 
 
 def lowstate_crc(raw: np.ndarray) -> int:
-    """The CRC the robot puts in LowState.crc: crc32_core over the first 522 words (everything but the crc)."""
+    """The CRC the robot puts in LowState.crc: crc32_core over the first 522 words (everything but the crc). The
+    first call builds the bit table (~35 ms): the ROS modes call it once before the first message."""
     return crc32_core_fast(np.frombuffer(raw.tobytes(), "<u4")[:522])
 
 
@@ -1033,6 +1034,7 @@ class RosRobot:
         self._lock = threading.Lock()
         self.n_states = 0
         self.check_crc = args.bad_crc_limit > 0
+        lowstate_crc(np.zeros((), LOW_STATE_DTYPE))  # the bit table now, not in the first callback
         self.n_bad_crc, self.bad_crc_run = 0, 0  # dropped messages: in all, and in a row (reset by a good one)
         self.write_lock = threading.Lock()  # the control loop and the watchdog both publish
         self.executor = rclpy.executors.SingleThreadedExecutor()
@@ -1142,6 +1144,7 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
         combo, _, at = item.partition("@")
         keys = sum(1 << REMOTE_BUTTONS.index(b) for b in parse_combo(combo))
         presses.append((float(at), keys))
+    lowstate_crc(np.zeros((), LOW_STATE_DTYPE))  # the bit table now, not between the first two messages
     t0 = next_t = time.monotonic()
     msg = LowState()
     while not stop.is_set():
