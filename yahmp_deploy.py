@@ -834,6 +834,9 @@ class Controller:
         # ---- safety checks (every active state) ----
         if not fresh:
             age = (now - st["t"]) * 1000 if st is not None else math.inf
+            if self.mode == "damp_init" and age < 1000.0:  # already damping: a gap in the first states (DDS start-up)
+                self.t_enter = now  # restarts the pre-damping time; the approach starts on a steady stream only
+                return self.damping_cmd(st)
             self.fault(now, f"/lowstate stale ({age:.0f} ms)")
             return self.damping_cmd(st)
         buttons = remote_buttons(st.get("remote"))
@@ -1256,8 +1259,9 @@ def realtime_priority(priority: int, who: str) -> str:
 
 class Watchdog:
     """The stale-/lowstate safety stop, in its own thread: sleeps until the latest good LowState is --stale-ms old
-    (at most 5 ms at a time), then latches damping and sends it at once, whatever the control loop is doing. The
-    loop holds `lock` while it reads the state, ticks and writes, so the two never interleave."""
+    (at most 5 ms at a time), then latches damping and sends it at once, whatever the control loop is doing (in the
+    states that send kp > 0: approach, hold, policy, end). The loop holds `lock` while it reads the state, ticks and
+    writes, so the two never interleave."""
 
     def __init__(self, args: Args, ctl: "Controller", robot, lock: threading.Lock):
         self.args, self.ctl, self.robot, self.lock = args, ctl, robot, lock
@@ -1274,7 +1278,7 @@ class Watchdog:
     def _run(self):
         ctl, robot, stale_s = self.ctl, self.robot, self.stale_s
         while not self.stop.is_set():
-            if ctl.mode in ("wait", "damping"):  # nothing to stop: the loop does not command a robot not heard
+            if ctl.mode in ("wait", "damp_init", "damping"):  # nothing to stop: no command or damping already
                 time.sleep(0.005)
                 continue
             deadline = robot.last_state_time() + stale_s
@@ -1283,7 +1287,8 @@ class Watchdog:
                 time.sleep(min(deadline - now, 0.005))
                 continue
             with self.lock:
-                if ctl.mode in ("wait", "damping") or time.monotonic() < robot.last_state_time() + stale_s:
+                if ctl.mode in ("wait", "damp_init", "damping") or \
+                        time.monotonic() < robot.last_state_time() + stale_s:
                     continue  # the loop got there first, or a state just came
                 now = time.monotonic()
                 st = robot.read()

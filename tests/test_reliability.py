@@ -21,7 +21,7 @@ import yahmp_motions as ym
 import yahmp_ppo as P
 import yahmp_teacher_student as TS
 from measure_watchdog import FakeRosRobot
-from test_deploy import make_checkpoint, synthetic_clip
+from test_deploy import _controller, _state, make_checkpoint, synthetic_clip
 
 ROOT = Path(__file__).resolve().parents[1]
 UNWRITABLE = "/sys/yahmp_unwritable_test"  # not writable even for root (sysfs), on any Linux machine
@@ -400,3 +400,22 @@ def test_bad_crc_is_dropped_counted_and_a_run_of_them_damps(clip_dir, tmp_path):
     assert stats["bad_crc"] >= 5
     t_damp = next(e["t"] for e in stats["events"] if e["state"] == "damping")
     assert t_damp - (robot.t0 + 0.6) < 0.5  # 5 bad messages (10 ms) and the next tick, well before stale (1 s)
+
+
+def test_a_gap_in_the_first_states_restarts_pre_damping(tmp_path):
+    """damp_init already sends damping: a stale /lowstate there (a DDS start-up gap, seen in the two-process test)
+    restarts the pre-damping time instead of ending the run; the approach starts only after --pre-damping-s of fresh
+    states; a stream lost for 1 s still ends it."""
+    ctl = _controller(tmp_path)  # pre-damping 0.1 s
+    ctl.tick(_state(0.0), 0.0)
+    assert ctl.mode == "damp_init"
+    cmd = ctl.tick(_state(0.0), 0.15)  # 150 ms old
+    assert ctl.mode == "damp_init" and np.all(cmd["kp"] == 0)
+    ctl.tick(_state(0.2), 0.2)
+    assert ctl.mode == "damp_init"  # 0.05 s of fresh states since the restart
+    ctl.tick(_state(0.26), 0.26)
+    assert ctl.mode == "approach"
+    ctl = _controller(tmp_path)
+    ctl.tick(_state(0.0), 0.0)
+    cmd = ctl.tick(_state(0.0), 1.01)
+    assert ctl.mode == "damping" and "stale" in ctl.reason and np.all(cmd["kp"] == 0)
