@@ -1108,7 +1108,6 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
     CRC is right (like the robot, a bad CRC is ignored), step, publish LowState (IMU quaternion w,x,y,z and gyro of
     the pelvis IMU, accelerometer, rpy, motor q/dq/tau_est for 0..28, mode_machine, tick in ms)."""
     rclpy, QoSProfile, Rel, Hist, LowCmd, LowState = _ros_imports()
-    print(f"[sim-robot] priority: {realtime_priority(args.rt_priority, 'sim-robot')}", flush=True)
     root_pos = anchor["root_pos"] if anchor else (0.0, 0.0, 0.793)
     root_quat = anchor["root_quat"] if anchor else (1.0, 0.0, 0.0, 0.0)
     sim = SimRobot(args.scene, args.sim_pd, root_pos, root_quat, DEFAULT_JOINT_POS, band=args.sim_band)
@@ -1148,6 +1147,7 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
         keys = sum(1 << REMOTE_BUTTONS.index(b) for b in parse_combo(combo))
         presses.append((float(at), keys))
     lowstate_crc(np.zeros((), LOW_STATE_DTYPE))  # the bit table now, not between the first two messages
+    print(f"[sim-robot] priority: {realtime_priority(args.rt_priority, 'sim-robot')}", flush=True)  # this loop only
     t0 = next_t = time.monotonic()
     msg = LowState()
     while not stop.is_set():
@@ -1236,8 +1236,10 @@ class Viewer:
 # MAIN LOOP: real-time priority, the stale-/lowstate watchdog, outputs
 # ======================================================================================================
 def realtime_priority(priority: int, who: str) -> str:
-    """SCHED_FIFO for this thread and the threads it starts later (Linux, root or CAP_SYS_NICE / rtprio limit);
-    else nice -10; else nothing, with a warning. Returns what was set."""
+    """SCHED_FIFO for the calling thread and the threads it starts later (Linux, root or CAP_SYS_NICE / rtprio
+    limit); else nice -10; else nothing, with a warning. Called after the DDS and ROS executor threads exist: they
+    stay at normal priority (a middleware thread that spins at SCHED_FIFO starves everything else). Returns what
+    was set."""
     if priority <= 0:
         return "normal (--rt-priority 0)"
     sys.setswitchinterval(0.001)  # a thread waiting for the GIL (the watchdog) gets it within 1 ms, not 5
@@ -1380,8 +1382,8 @@ def main(args: Args, robot=None) -> dict:
                        band=args.sim_band)
         viewer = Viewer(sim) if args.viewer else None
     elif robot is None:
-        print(f"[deploy] priority: {realtime_priority(args.rt_priority, 'deploy')}", flush=True)  # threads inherit
-        robot = RosRobot(args)
+        robot = RosRobot(args)  # its DDS and executor threads at normal priority; the loop and the watchdog:
+        print(f"[deploy] priority: {realtime_priority(args.rt_priority, 'deploy')}", flush=True)
     loop_lock = threading.Lock()
     watchdog = Watchdog(args, ctl, robot, loop_lock).start() if hasattr(robot, "last_state_time") else None
     crc_limit = args.bad_crc_limit if hasattr(robot, "bad_crc_run") else 0

@@ -1,7 +1,7 @@
 """The stale-/lowstate safety stop of yahmp_deploy.py under CPU load, measured: the real control loop (a random
 policy at 50 Hz, the watchdog thread, SCHED_FIFO as in the ROS modes) against a fake robot whose LowState stream
-(500 Hz, from a thread that packs and CRC-checks each message like RosRobot's callback) stops at a random time in
-the policy phase. Per trial: the time from the last state to the first damping command written. With --stress, one
+(500 Hz, from a normal-priority thread that packs and CRC-checks each message like RosRobot's DDS callback) stops at
+a random time in the policy phase. Per trial: the time from the last state to the first damping command written. With --stress, one
 spinning process per core runs meanwhile (on top of whatever else loads the machine).
 
     python tests/measure_watchdog.py --trials 200 --stress     # one JSON line: n, p50, p99, max (ms), priority
@@ -41,6 +41,10 @@ class FakeRosRobot:
         threading.Thread(target=self._feed, daemon=True).start()
 
     def _feed(self):
+        try:  # like RosRobot's DDS callback thread: normal priority
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except (AttributeError, OSError):
+            pass
         while self.running:
             now = time.monotonic()
             rel = now - self.t0 if self.t0 is not None else -1.0
