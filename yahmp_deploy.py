@@ -1111,6 +1111,7 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
     root_pos = anchor["root_pos"] if anchor else (0.0, 0.0, 0.793)
     root_quat = anchor["root_quat"] if anchor else (1.0, 0.0, 0.0, 0.0)
     sim = SimRobot(args.scene, args.sim_pd, root_pos, root_quat, DEFAULT_JOINT_POS, band=args.sim_band)
+    middleware_priority(args.rt_priority)  # DDS and executor threads at nice -10, this loop SCHED_FIFO (below)
     rclpy.init()
     node = rclpy.create_node("yahmp_sim_robot")
     pub = node.create_publisher(LowState, args.lowstate_topic, 1)
@@ -1235,11 +1236,21 @@ class Viewer:
 # ======================================================================================================
 # MAIN LOOP: real-time priority, the stale-/lowstate watchdog, outputs
 # ======================================================================================================
+def middleware_priority(priority: int):
+    """nice -10 (where permitted) for the calling thread and the threads it starts next: the DDS and ROS executor
+    threads get ~10x the CPU share of a normal process under load, without real-time priority."""
+    if priority > 0:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, -10)
+        except (AttributeError, OSError):
+            pass
+
+
 def realtime_priority(priority: int, who: str) -> str:
     """SCHED_FIFO for the calling thread and the threads it starts later (Linux, root or CAP_SYS_NICE / rtprio
     limit); else nice -10; else nothing, with a warning. Called after the DDS and ROS executor threads exist: they
-    stay at normal priority (a middleware thread that spins at SCHED_FIFO starves everything else). Returns what
-    was set."""
+    stay at nice -10 (a middleware thread spinning at SCHED_FIFO starved both processes for seconds in a test).
+    Returns what was set."""
     if priority <= 0:
         return "normal (--rt-priority 0)"
     sys.setswitchinterval(0.001)  # a thread waiting for the GIL (the watchdog) gets it within 1 ms, not 5
@@ -1382,7 +1393,8 @@ def main(args: Args, robot=None) -> dict:
                        band=args.sim_band)
         viewer = Viewer(sim) if args.viewer else None
     elif robot is None:
-        robot = RosRobot(args)  # its DDS and executor threads at normal priority; the loop and the watchdog:
+        middleware_priority(args.rt_priority)
+        robot = RosRobot(args)  # its DDS and executor threads at nice -10; the loop and the watchdog:
         print(f"[deploy] priority: {realtime_priority(args.rt_priority, 'deploy')}", flush=True)
     loop_lock = threading.Lock()
     watchdog = Watchdog(args, ctl, robot, loop_lock).start() if hasattr(robot, "last_state_time") else None
