@@ -1,6 +1,6 @@
 """The stale-/lowstate safety stop of yahmp_deploy.py under CPU load, measured: the real control loop (a random
 policy at 50 Hz, the watchdog thread, SCHED_FIFO as in the ROS modes) against a fake robot whose LowState stream
-(500 Hz, from a normal-priority thread that packs and CRC-checks each message like RosRobot's DDS callback) stops at
+(500 Hz, from a nice -10 thread that packs and CRC-checks each message like RosRobot's DDS callback) stops at
 a random time in the policy phase. Per trial: the time from the last state to the first damping command written. With --stress, one
 spinning process per core runs meanwhile (on top of whatever else loads the machine).
 
@@ -41,8 +41,9 @@ class FakeRosRobot:
         threading.Thread(target=self._feed, daemon=True).start()
 
     def _feed(self):
-        try:  # like RosRobot's DDS callback thread: normal priority
+        try:  # like RosRobot's DDS callback thread: not real-time, nice -10 (yahmp_deploy.middleware_priority)
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            os.setpriority(os.PRIO_PROCESS, 0, -10)
         except (AttributeError, OSError):
             pass
         while self.running:
