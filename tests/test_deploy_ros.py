@@ -9,7 +9,8 @@ when the build is impossible (no cmake or c++, no package index), or failed with
 
 The timing-sensitive tests run twice: on the machine as it is, and with one spinning process per core on top
 (`cpu_stress`). Their tolerances come from the measured stale-to-damping distribution (tests/measure_watchdog.py,
-README "Performance"): SCHED_FIFO, 200 trials on 2 busy cores, max about 101 ms for the 100 ms bound."""
+README "Safety"): SCHED_FIFO, 200 trials on 2 cores with the stress, p99 101.3 ms, max 101.5 ms for the 100 ms
+bound."""
 import fcntl
 import os
 import shutil
@@ -83,7 +84,7 @@ def ros_python() -> Path:
     return py
 
 
-STALE_TOL_S = 0.015  # damping within 100 ms + this of the last /lowstate (measured max +1.1 ms under stress)
+STALE_TOL_S = 0.015  # damping within 100 ms + this of the last /lowstate (measured max +1.5 ms under stress)
 EVENT_TOL_S = 0.1  # a remote press seen within this of its scripted time (LowState every 5 ms, ticks every 20 ms)
 
 
