@@ -750,8 +750,6 @@ class MujocoWorlds:
         nthread = max(1, min(cores, N))
         self.models = [copy.copy(mjm) for _ in range(nthread)]  # per thread; per-world parameters written per step
         self.datas = [mujoco.MjData(mjm) for _ in range(N)]
-        bounds = np.linspace(0, N, nthread + 1).astype(int)
-        self.slices = [(k, int(bounds[k]), int(bounds[k + 1])) for k in range(nthread)]
         self.pool = ThreadPoolExecutor(nthread)
         f32 = lambda *s: np.zeros((N, *s), np.float32)  # noqa: E731
         nb, K = mjm.nbody, nconmax
@@ -772,7 +770,7 @@ class MujocoWorlds:
         self.slot = {"geom": np.zeros((N, K, 2), np.int32), "efc_address": np.zeros((N, K), np.int32),
                      "frame": np.zeros((N, K, 3, 3), np.float32), "friction": np.zeros((N, K, 5), np.float32)}
         self.slot_world = np.repeat(np.arange(N, dtype=np.int32), K).reshape(N, K)
-        self.kinematics()
+        self._run(0, np.arange(N))
 
     def _world(self, m: mujoco.MjModel, i: int, nstep: int):
         """One world: inputs in, nstep mj_step (0: kinematics only), outputs out."""
@@ -808,17 +806,19 @@ class MujocoWorlds:
         D.qpos[i], D.qvel[i], D.xpos[i], D.xquat[i], D.cvel[i] = d.qpos, d.qvel, d.xpos, d.xquat, d.cvel
         D.subtree_com[i], D.xipos[i], D.xaxis[i], D.xanchor[i] = d.subtree_com, d.xipos, d.xaxis, d.xanchor
 
-    def _run(self, nstep: int):
-        def part(job):
-            k, lo, hi = job
-            for i in range(lo, hi):
+    def _run(self, nstep: int, worlds: np.ndarray):
+        def part(k):
+            for i in chunks[k].tolist():
                 self._world(self.models[k], i, nstep)
-        for _ in self.pool.map(part, self.slices):
+        chunks = np.array_split(worlds, len(self.models))
+        for _ in self.pool.map(part, range(len(self.models))):
             pass
+        D = self.d  # the state the kinematics are of (kinematics() skips worlds whose state did not change)
+        self._seen = (D.qpos.copy(), D.qvel.copy(), self.m.body_ipos.copy())
 
     def step(self, nstep: int):
         """nstep physics steps of every world, then the kinematics of the final state; contacts packed."""
-        self._run(nstep)
+        self._run(nstep, np.arange(self.N))
         valid = np.arange(self.K)[None] < self.ncon[:, None]  # (N, K)
         n = int(self.ncon.sum())
         c = self.d.contact
@@ -828,8 +828,11 @@ class MujocoWorlds:
         self.d.nacon[0] = n
 
     def kinematics(self):
-        """Kinematics, COM frames and velocities of the current qpos/qvel of every world (after resets)."""
-        self._run(0)
+        """Kinematics, COM frames and velocities of the current qpos/qvel of the worlds whose state (or torso COM)
+        changed since the last pass (after resets: only the reset worlds)."""
+        D, (q, v, ipos) = self.d, self._seen
+        changed = ~((D.qpos == q).all(1) & (D.qvel == v).all(1) & (self.m.body_ipos == ipos).all((1, 2)))
+        self._run(0, np.flatnonzero(changed))
 
 
 # ======================================================================================================
