@@ -93,6 +93,9 @@ class Args:
     """MuJoCo scene (relative paths are from this script's folder)"""
     no_plots: bool = False
     """skip the figures (tables and summary only)"""
+    curves: str = ""
+    """a training run directory: write <out>/curves.png (episode length, return, e_bodies^p, action std against env
+    steps, from its tensorboard events) and exit; no policy needed"""
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -1184,8 +1187,50 @@ def _merge_repeated_flags(argv: list[str], flags=("--ckpt", "--onnx", "--video")
     return rest
 
 
+CURVES = [("episode/length_s", "episode length (s)"), ("charts/episode_return", "episode return"),
+          ("tracking/e_bodies_p", "e_bodies^p (m)"), ("charts/action_std", "action std")]
+
+
+def write_curves(run_dir: str, out: Path) -> Path:
+    """Learning curves of a yahmp_ppo.py run: the CURVES scalars of its tensorboard events (logged per iteration)
+    against env steps (iteration x num_steps x num_envs of its config.json), one panel each, as <out>/curves.png."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    run = Path(run_dir)
+    try:
+        cfg = json.loads((run / "config.json").read_text())
+        per_iteration = int(cfg["num_steps"]) * int(cfg["num_envs"])
+    except (OSError, ValueError, KeyError) as e:
+        raise EvalError(f"{run}: not a training run directory (config.json: {e})") from None
+    acc = EventAccumulator(str(run), size_guidance={"scalars": 0})
+    acc.Reload()
+    missing = [tag for tag, _ in CURVES if tag not in acc.Tags().get("scalars", [])]
+    if missing:
+        raise EvalError(f"{run}: no tensorboard scalars {missing}")
+    fig, axes = plt.subplots(1, len(CURVES), figsize=(4 * len(CURVES), 3.2))
+    for ax, (tag, label) in zip(axes, CURVES):
+        ev = acc.Scalars(tag)
+        ax.plot([e.step * per_iteration for e in ev], [e.value for e in ev], lw=1.2)
+        ax.set_xlabel("env steps")
+        ax.set_title(label, fontsize=10)
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{run.name}: {cfg['num_envs']} envs, motions {cfg.get('motions')}", fontsize=10)
+    fig.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    path, tmp = out / "curves.png", out / "curves.tmp.png"
+    fig.savefig(tmp, dpi=80)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
 def main(args: Args) -> dict:
     t_start = time.time()
+    if args.curves:
+        print(f"[eval] wrote {write_curves(args.curves, Path(args.out))}")
+        return {}
     policies = [("ckpt", p) for p in args.ckpt] + [("onnx", p) for p in args.onnx]
     wrist_modes(args.wrist_ref, len(policies))
     if not policies:

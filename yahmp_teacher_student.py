@@ -81,6 +81,8 @@ class Args:
     """total number of PPO iterations (each collects num_steps x num_envs env steps); a resumed run goes on to it"""
     device: str = "cuda" if torch.cuda.is_available() else "cpu"
     """torch / Warp device: cuda (or cuda:N) or cpu"""
+    sim: Literal["warp", "mujoco"] = "warp"
+    """physics backend: MuJoCo Warp (GPU, or Warp's serial CPU device) or C MuJoCo on all CPU cores (--device cpu)"""
     seed: int = 1
     """random seed (torch, numpy, python); each torchrun rank adds its rank"""
     run_dir: Optional[str] = None
@@ -758,6 +760,121 @@ def share_cuda_stream(wp, dev: torch.device):
 
 
 # ======================================================================================================
+# C MUJOCO BACKEND (--sim mujoco): the arrays TrackingEnv reads, for all worlds, stepped by a thread pool
+# ======================================================================================================
+class MujocoWorlds:
+    """N C-MuJoCo worlds (one MjData each) behind the batched arrays TrackingEnv reads from MuJoCo Warp, with Warp's
+    names and layouts: float32 numpy arrays (N, ...) in `d` (qpos, qvel, ctrl, xpos, xquat, cvel, subtree_com,
+    xipos, xaxis, xanchor, qfrc_bias, xfrc_applied, qacc_warmstart, efc.force (N, njmax), the contacts pooled in
+    world order with `nacon` of them, the overflow bitmask) and `m` (geom_friction, body_ipos per world). A persistent
+    pool of one thread per core steps contiguous slices of worlds; for each world a thread copies in the inputs (state,
+    ctrl, applied forces, warm start; the world's foot friction and torso COM into the thread's own MjModel), runs the
+    substeps (mj_step releases the GIL), recomputes kinematics, COM frames and velocities of the final state (as Warp's
+    _kinematics: contacts, efc forces and qfrc_bias stay those of the last substep, as on Warp) and copies every
+    output back in the same pass. float64 inside a step, float32 between steps (the Warp state's precision)."""
+
+    NEFC_OVERFLOW, SOLVER_ITERATIONS = 1, 1 << 9  # Warp's bits: dropped rows (here: more than the buffers hold), iterations
+
+    def __init__(self, mjm: mujoco.MjModel, N: int, nconmax: int, njmax: int):
+        import copy
+        from concurrent.futures import ThreadPoolExecutor
+        from types import SimpleNamespace
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        self.N, self.K, self.J = N, nconmax, njmax
+        nthread = max(1, min(cores, N))
+        self.models = [copy.copy(mjm) for _ in range(nthread)]  # per thread; per-world parameters written per step
+        self.datas = [mujoco.MjData(mjm) for _ in range(N)]
+        self.pool = ThreadPoolExecutor(nthread)
+        f32 = lambda *s: np.zeros((N, *s), np.float32)  # noqa: E731
+        nb, K = mjm.nbody, nconmax
+        self.d = SimpleNamespace(
+            qpos=np.tile(mjm.qpos0.astype(np.float32), (N, 1)), qvel=f32(mjm.nv), ctrl=f32(mjm.nu),
+            xpos=f32(nb, 3), xquat=f32(nb, 4), cvel=f32(nb, 6), subtree_com=f32(nb, 3), xipos=f32(nb, 3),
+            xaxis=f32(mjm.njnt, 3), xanchor=f32(mjm.njnt, 3), qfrc_bias=f32(mjm.nv), xfrc_applied=f32(nb, 6),
+            qacc_warmstart=f32(mjm.nv), overflow=np.zeros(N, np.int32), nacon=np.zeros(1, np.int32),
+            efc=SimpleNamespace(force=f32(njmax)),
+            contact=SimpleNamespace(geom=np.zeros((N * K, 2), np.int32), worldid=np.zeros(N * K, np.int32),
+                                    efc_address=np.full((N * K, 1), -1, np.int32),
+                                    frame=np.zeros((N * K, 3, 3), np.float32),
+                                    friction=np.zeros((N * K, 5), np.float32)))
+        self.m = SimpleNamespace(geom_friction=np.tile(mjm.geom_friction.astype(np.float32), (N, 1, 1)),
+                                 body_ipos=np.tile(mjm.body_ipos.astype(np.float32), (N, 1, 1)))
+        # each world's contacts land in its own K slots; step() packs them in world order (Warp's pooled layout)
+        self.ncon = np.zeros(N, np.int32)
+        self.slot = {"geom": np.zeros((N, K, 2), np.int32), "efc_address": np.zeros((N, K), np.int32),
+                     "frame": np.zeros((N, K, 3, 3), np.float32), "friction": np.zeros((N, K, 5), np.float32)}
+        self.slot_world = np.repeat(np.arange(N, dtype=np.int32), K).reshape(N, K)
+        self._run(0, np.arange(N))
+
+    @staticmethod
+    def _unstable(d: mujoco.MjData) -> int:
+        """Count of MuJoCo's divergence warnings (bad qpos, qvel, qacc: mj_step then resets the world to qpos0)."""
+        w = mujoco.mjtWarning
+        return sum(d.warning[k].number for k in (w.mjWARN_BADQPOS, w.mjWARN_BADQVEL, w.mjWARN_BADQACC))
+
+    def _world(self, m: mujoco.MjModel, i: int, nstep: int):
+        """One world: inputs in, nstep mj_step (0: kinematics only), outputs out."""
+        d, D = self.datas[i], self.d
+        m.geom_friction[:] = self.m.geom_friction[i]
+        m.body_ipos[:] = self.m.body_ipos[i]
+        d.qpos[:], d.qvel[:] = D.qpos[i], D.qvel[i]
+        if nstep:
+            d.ctrl[:], d.xfrc_applied[:], d.qacc_warmstart[:] = D.ctrl[i], D.xfrc_applied[i], D.qacc_warmstart[i]
+            unstable, flags = self._unstable(d), 0
+            for _ in range(nstep):
+                mujoco.mj_step(m, d)
+                if d.solver_niter[0] >= m.opt.iterations:
+                    flags |= self.SOLVER_ITERATIONS
+            n, nefc, c = d.ncon, d.nefc, d.contact
+            k = min(n, self.K)
+            s = self.slot
+            s["geom"][i, :k], s["efc_address"][i, :k] = c.geom[:k], c.efc_address[:k]
+            s["frame"][i, :k], s["friction"][i, :k] = c.frame[:k].reshape(k, 3, 3), c.friction[:k]
+            self.ncon[i] = k
+            D.efc.force[i, :min(nefc, self.J)] = d.efc_force[:self.J]
+            D.qacc_warmstart[i] = d.qacc_warmstart
+            D.qfrc_bias[i] = d.qfrc_bias
+            if n > self.K or nefc > self.J:
+                flags |= self.NEFC_OVERFLOW
+            D.overflow[i] = flags
+            if self._unstable(d) != unstable:  # MuJoCo reset the diverged world to qpos0: report NaN (a reset)
+                d.qpos[:] = np.nan
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_comVel(m, d)
+        D.qpos[i], D.qvel[i], D.xpos[i], D.xquat[i], D.cvel[i] = d.qpos, d.qvel, d.xpos, d.xquat, d.cvel
+        D.subtree_com[i], D.xipos[i], D.xaxis[i], D.xanchor[i] = d.subtree_com, d.xipos, d.xaxis, d.xanchor
+
+    def _run(self, nstep: int, worlds: np.ndarray):
+        def part(k):
+            for i in chunks[k].tolist():
+                self._world(self.models[k], i, nstep)
+        chunks = np.array_split(worlds, len(self.models))
+        for _ in self.pool.map(part, range(len(self.models))):
+            pass
+        D = self.d  # the state the kinematics are of (kinematics() skips worlds whose state did not change)
+        self._seen = (D.qpos.copy(), D.qvel.copy(), self.m.body_ipos.copy())
+
+    def step(self, nstep: int):
+        """nstep physics steps of every world, then the kinematics of the final state; contacts packed."""
+        self._run(nstep, np.arange(self.N))
+        valid = np.arange(self.K)[None] < self.ncon[:, None]  # (N, K)
+        n = int(self.ncon.sum())
+        c = self.d.contact
+        c.geom[:n], c.efc_address[:n, 0] = self.slot["geom"][valid], self.slot["efc_address"][valid]
+        c.frame[:n], c.friction[:n], c.worldid[:n] = self.slot["frame"][valid], self.slot["friction"][valid], \
+            self.slot_world[valid]
+        self.d.nacon[0] = n
+
+    def kinematics(self):
+        """Kinematics, COM frames and velocities of the current qpos/qvel of the worlds whose state (or torso COM)
+        changed since the last pass (after resets: only the reset worlds)."""
+        D, (q, v, ipos) = self.d, self._seen
+        changed = ~((D.qpos == q).all(1) & (D.qvel == v).all(1) & (self.m.body_ipos == ipos).all((1, 2)))
+        self._run(0, np.flatnonzero(changed))
+
+
+# ======================================================================================================
 # ENVIRONMENT: batched G1 tracking on MuJoCo Warp, torch views of the Warp arrays
 # ======================================================================================================
 class TrackingEnv:
@@ -765,20 +882,24 @@ class TrackingEnv:
     substeps (CUDA graph on GPU). All state lives on the device; no Python loop over environments."""
 
     def __init__(self, args: Args, lib: Optional[MotionLibrary] = None, sampler: Optional[AdaptiveSampler] = None):
-        import warp as wp
-        wp.config.quiet = True  # no banner
-        if hasattr(wp, "LOG_WARNING"):
-            wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
-        import mujoco_warp as mjw
-        self.wp, self.mjw = wp, mjw
         self.args = args
         self.N = N = args.num_envs
         self.device = dev = resolve_device(args.device)
         self.cuda = dev.type == "cuda"
-        self.wp_device = str(dev)  # "cuda:N" or "cpu": the same name for torch and Warp
-        wp.set_device(self.wp_device)
-        if self.cuda:
-            share_cuda_stream(wp, dev)
+        self.cpu_worlds = None  # MujocoWorlds with --sim mujoco
+        if args.sim == "warp":
+            import warp as wp
+            wp.config.quiet = True  # no banner
+            if hasattr(wp, "LOG_WARNING"):
+                wp.config.log_level = wp.LOG_WARNING  # no per-module load lines
+            import mujoco_warp as mjw
+            self.wp, self.mjw = wp, mjw
+            self.wp_device = str(dev)  # "cuda:N" or "cpu": the same name for torch and Warp
+            wp.set_device(self.wp_device)
+            if self.cuda:
+                share_cuda_stream(wp, dev)
+        elif self.cuda:
+            raise SystemExit("error: --sim mujoco runs on the CPU: pass --device cpu")
 
         # ---- model with the selected actuation profile (eqs. 7-8) ----
         self.mjm = mjm = load_model(args.actuation)
@@ -793,9 +914,14 @@ class TrackingEnv:
         self.feet_idx = torch.tensor([TRACKED_BODIES.index(n) for n in FEET], device=dev)
 
         # per-world parameters (DR table): foot-ground friction, torso COM offset
-        self.m = m = mjw.put_model(mjm, batch_sizes={"geom_friction": N, "body_ipos": N})
-        m.opt.warn_overflow = 0  # overflows are counted per world and logged, not printed by the kernels
-        self.d = d = mjw.make_data(mjm, nworld=N, nconmax=args.nconmax, njmax=args.njmax)
+        if args.sim == "warp":
+            self.m = m = mjw.put_model(mjm, batch_sizes={"geom_friction": N, "body_ipos": N})
+            m.opt.warn_overflow = 0  # overflows are counted per world and logged, not printed by the kernels
+            self.d = d = mjw.make_data(mjm, nworld=N, nconmax=args.nconmax, njmax=args.njmax)
+            T = wp.to_torch
+        else:  # the same names over numpy arrays of all worlds (MujocoWorlds)
+            self.cpu_worlds = MujocoWorlds(mjm, N, args.nconmax, args.njmax)
+            m, d, T = self.cpu_worlds.m, self.cpu_worlds.d, torch.from_numpy
         foot_geoms = [g for g in range(mjm.ngeom)  # the 14 collision capsules of the two ankle-roll links
                       if mjm.geom_bodyid[g] in self.feet_ids and mjm.geom_contype[g] + mjm.geom_conaffinity[g] > 0]
         geom_foot = torch.full((mjm.ngeom,), -1, dtype=torch.long)
@@ -805,8 +931,7 @@ class TrackingEnv:
         self.foot_geoms = torch.tensor(foot_geoms, device=dev)
         self.torso_id = body_names.index("torso_link")
 
-        # ---- torch zero-copy views of the Warp arrays ----
-        T = wp.to_torch
+        # ---- torch zero-copy views of the Warp (or MujocoWorlds) arrays ----
         self.qpos, self.qvel, self.ctrl = T(d.qpos), T(d.qvel), T(d.ctrl)  # (N, 36) (N, 35) (N, 29)
         self.xpos, self.xquat, self.cvel = T(d.xpos), T(d.xquat), T(d.cvel)  # (N, 31, 3) (N, 31, 4) (N, 31, 6)
         self.subtree_com, self.xfrc = T(d.subtree_com), T(d.xfrc_applied)  # (N, 31, 3) (N, 31, 6)
@@ -908,11 +1033,15 @@ class TrackingEnv:
     # ------------------------------------------------------------------ physics
     def _kinematics(self):
         """Positions, COM frames and velocities of the current qpos/qvel (observations and rewards read them)."""
+        if self.cpu_worlds is not None:
+            return self.cpu_worlds.kinematics()
         self.mjw.kinematics(self.m, self.d)
         self.mjw.com_pos(self.m, self.d)
         self.mjw.com_vel(self.m, self.d)
 
     def _physics(self):
+        if self.cpu_worlds is not None:
+            return self.cpu_worlds.step(DECIMATION)
         for _ in range(DECIMATION):
             self.mjw.step(self.m, self.d)
         self._kinematics()  # make xpos/cvel consistent with the final qpos/qvel

@@ -353,8 +353,8 @@ def test_short_run_both_stages(motions, tmp_path, capsys):
 
 
 # ------------------------------------------------------------------------------------------------ the copy
-SHARED = ["TrackingEnv", "MotionLibrary", "AdaptiveSampler", "load_clip", "resolve_motion_paths", "Normalizer",
-          "HistoryEncoder", "mlp", "Actor", "Critic", "compute_gae", "checkpoint_meta", "save_checkpoint",
+SHARED = ["TrackingEnv", "MujocoWorlds", "MotionLibrary", "AdaptiveSampler", "load_clip", "resolve_motion_paths",
+          "Normalizer", "HistoryEncoder", "mlp", "Actor", "Critic", "compute_gae", "checkpoint_meta", "save_checkpoint",
           "export_onnx", "load_model", "actuation_profile", "obs_layout", "seed_everything", "rng_state",
           "set_rng_state", "ppo_loss"]
 
