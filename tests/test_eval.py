@@ -334,3 +334,22 @@ def test_wrist_ref_zero(model):
     assert E.wrist_modes("zero,recorded", 2) == [True, False] and E.wrist_modes("zero", 3) == [True] * 3
     with pytest.raises(E.EvalError):
         E.wrist_modes("zero,recorded", 3)
+
+
+def test_curves_from_tensorboard_events(tmp_path):
+    """--curves RUN_DIR: a PNG of the four learning curves from a run's tensorboard events, against env steps; a
+    directory that is not a run gives a one-line error."""
+    from torch.utils.tensorboard import SummaryWriter
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"num_envs": 8, "num_steps": 24, "motions": "x.npz"}))
+    w = SummaryWriter(str(run))
+    for it in range(1, 6):
+        for tag, _ in E.CURVES:
+            w.add_scalar(tag, 0.1 * it, it)
+    w.close()
+    E.main(E.Args(curves=str(run), out=str(tmp_path / "out")))
+    png = tmp_path / "out" / "curves.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not (tmp_path / "out" / "curves.tmp.png").exists()
+    with pytest.raises(E.EvalError, match="not a training run directory"):
+        E.write_curves(str(tmp_path), tmp_path / "out2")
