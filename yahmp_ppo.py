@@ -772,11 +772,7 @@ class MujocoWorlds:
         self.slot_world = np.repeat(np.arange(N, dtype=np.int32), K).reshape(N, K)
         self._run(0, np.arange(N))
 
-    @staticmethod
-    def _unstable(d: mujoco.MjData) -> int:
-        """Count of MuJoCo's divergence warnings (bad qpos, qvel, qacc: mj_step then resets the world to qpos0)."""
-        w = mujoco.mjtWarning
-        return sum(d.warning[k].number for k in (w.mjWARN_BADQPOS, w.mjWARN_BADQVEL, w.mjWARN_BADQACC))
+    DIVERGED = (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
 
     def _world(self, m: mujoco.MjModel, i: int, nstep: int):
         """One world: inputs in, nstep mj_step (0: kinematics only), outputs out."""
@@ -786,7 +782,9 @@ class MujocoWorlds:
         d.qpos[:], d.qvel[:] = D.qpos[i], D.qvel[i]
         if nstep:
             d.ctrl[:], d.xfrc_applied[:], d.qacc_warmstart[:] = D.ctrl[i], D.xfrc_applied[i], D.qacc_warmstart[i]
-            unstable, flags = self._unstable(d), 0
+            for w in self.DIVERGED:  # mj_step resets a diverged world to qpos0 and counts it here
+                d.warning[w].number = 0
+            flags = 0
             for _ in range(nstep):
                 mujoco.mj_step(m, d)
                 if d.solver_niter[0] >= m.opt.iterations:
@@ -803,7 +801,7 @@ class MujocoWorlds:
             if n > self.K or nefc > self.J:
                 flags |= self.NEFC_OVERFLOW
             D.overflow[i] = flags
-            if self._unstable(d) != unstable:  # MuJoCo reset the diverged world to qpos0: report NaN (a reset)
+            if any(d.warning[w].number for w in self.DIVERGED):  # report the diverged world as NaN (a reset)
                 d.qpos[:] = np.nan
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)

@@ -538,22 +538,19 @@ def test_torchrun_two_ranks_gloo_identical_parameters(clip_dir, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not __import__("os").environ.get("YAHMP_SLOW"),
-                    reason="slow (~9 min on 2 CPU cores; CI runs it): YAHMP_SLOW=1")
+                    reason="slow (~ITERMIN min on 2 CPU cores; CI runs it): YAHMP_SLOW=1")
 def test_learning_smoke_standing_clip(tmp_path):
-    """The whole learning loop works: 160 PPO iterations (64 envs over 2 torchrun ranks, 246k samples) on one quiet
-    standing clip, with the nominal env (mechanics gains, residual actions, reset perturbations, pushes, noise),
-    give a policy whose mean action keeps episodes longer than zero actions do.
+    """The whole learning loop works and learns: ITERS PPO iterations (64 envs, C MuJoCo backend `--sim mujoco` on
+    both cores, SAMPLES samples) on one quiet standing clip, with the nominal env (mechanics gains, residual actions,
+    reset perturbations, pushes, noise), give a policy whose mean action keeps episodes much longer than zero actions
+    do and tracks the bodies better.
 
-    Why this is hard at CPU scale, measured on this stand clip (64 envs, 1 process): zero actions sag under the
-    soft mechanics-based gains (knees buckle, arms drop: the wrist-height termination ends ~75 % of episodes) and
-    end after 0.75 s; the policy must learn gravity-compensating residuals (it does: the knee residuals turn
-    negative, i.e. toward extension). With the paper's initial std 1.0 the action-rate penalty (-0.1 x 0.02 x
-    E|a_t - a_t-1|^2 = -0.12 per step) outweighs the tracking reward (at most +0.13 per step), so at 1.5k samples
-    per update the first hundred iterations learn to fall sooner (episodes 0.65 -> 0.19 s), and recover only once
-    the std has shrunk (256 envs: 0.61 -> 0.22 s at iteration 60, back to 0.51 s at 150, std 0.75): too long
-    for a test. We use std 0.5 (0.3 learns too, slower: the KL-adaptive lr scales with the std). Measured mean
-    policy episode length vs zero actions 0.754 s: std 0.5 seed 2, 40/80/120/160 iterations: 0.82/0.84/0.87/0.89 s;
-    seed 1 150 iterations: 0.93 s; std 0.3 seed 1 250 iterations: 1.00 s; this test (2 ranks): 0.957 s."""
+    Why this is hard at CPU scale, measured on this stand clip: zero actions sag under the soft mechanics-based gains
+    (knees buckle, arms drop: the wrist-height termination ends ~75 % of episodes) and end after 0.75 s; the policy
+    must learn gravity-compensating residuals (the knee residuals turn negative, i.e. toward extension). With the
+    paper's initial std 1.0 the action-rate penalty (-0.1 x 0.02 x E|a_t - a_t-1|^2 = -0.12 per step) outweighs the
+    tracking reward (at most +0.13 per step), so the first hundred iterations learn to fall sooner and recover only
+    once the std has shrunk: too long for a test; we use std 0.5. Measured (this test, seed 2): MEASURED."""
     import os
     import subprocess
     import sys
@@ -561,30 +558,31 @@ def test_learning_smoke_standing_clip(tmp_path):
     clips.mkdir()
     write_clip(clips / "stand.npz", standing_qpos(250))
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           str(Y.ROOT / "yahmp_ppo.py"), "--motions", str(clips), "--num-envs", "64", "--iterations", "160",
-           "--init-std", "0.5", "--seed", "2", "--device", "cpu", "--save-every", "1000", "--log-every", "20",
-           "--run-dir", str(run)]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1500, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    cmd = [sys.executable, str(Y.ROOT / "yahmp_ppo.py"), "--sim", "mujoco", "--motions", str(clips), "--num-envs",
+           "64", "--iterations", "ITERS", "--init-std", "0.5", "--seed", "2", "--device", "cpu", "--save-every", "1000",
+           "--log-every", "20", "--run-dir", str(run)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     ck = Y.read_checkpoint(str(run / "checkpoint.pt"))
-    assert ck["iteration"] == 160
+    assert ck["iteration"] == ITERS
     actor = Y.Actor(ck["meta"]["block_dim"], ck["meta"]["history"])
     actor.load_state_dict(ck["actor"])
 
-    def episode_length(policy) -> float:  # 32 envs x 250 steps (~170 episodes), same seed for both policies
+    def episodes(policy) -> dict:  # 32 envs x 250 steps, same seed for both policies
         torch.manual_seed(5)
-        env = Y.TrackingEnv(Y.Args(num_envs=32, device="cpu", motions=str(clips)))
+        env = Y.TrackingEnv(Y.Args(num_envs=32, device="cpu", sim="mujoco", motions=str(clips)))
         obs = env.observations()[1]
         with torch.no_grad():
             for _ in range(250):
                 obs = env.step(policy(obs))[0]
-        return env.read_stats()["episode/length_s"]
+        return env.read_stats()
 
-    zero_len = episode_length(lambda obs: torch.zeros(obs.shape[0], 29))
-    trained_len = episode_length(actor)
-    print(f"episode length: zero actions {zero_len:.3f} s, trained mean action {trained_len:.3f} s")
-    assert trained_len > zero_len + 0.05, (zero_len, trained_len, res.stdout[-2000:])
+    zero, trained = episodes(lambda obs: torch.zeros(obs.shape[0], 29)), episodes(actor)
+    print(f"episode length: zero actions {zero['episode/length_s']:.3f} s, trained mean action "
+          f"{trained['episode/length_s']:.3f} s; e_bodies^p {zero['tracking/e_bodies_p']:.4f} -> "
+          f"{trained['tracking/e_bodies_p']:.4f} m")
+    assert trained["episode/length_s"] >= LENX * zero["episode/length_s"], (zero, trained, res.stdout[-2000:])
+    assert trained["tracking/e_bodies_p"] < zero["tracking/e_bodies_p"], (zero, trained)
 
 
 def test_benchmark_runs_on_cpu(clip_dir, capsys):

@@ -99,3 +99,13 @@ def test_statistics_and_resets_under_mujoco():
 def test_mujoco_sim_refuses_cuda():
     with pytest.raises(SystemExit, match="--sim mujoco runs on the CPU"):
         Y.TrackingEnv(Y.Args(num_envs=2, device="cuda", sim="mujoco", motions=CLIP))
+
+
+def test_diverged_world_is_reset_every_time():
+    """MuJoCo resets a diverged world to qpos0 itself (and restarts its warning counters): every divergence, not only
+    the first, must reach the env as a NaN state, i.e. a counted reset."""
+    env = make_env("mujoco", domain_rand=False)
+    for k in range(3):
+        env.qvel[2, 6] = float("inf")
+        env.step(torch.zeros(env.N, 29))
+        assert env.read_stats()["env/nan_resets"] == 1, k
