@@ -538,10 +538,10 @@ def test_torchrun_two_ranks_gloo_identical_parameters(clip_dir, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not __import__("os").environ.get("YAHMP_SLOW"),
-                    reason="slow (~ITERMIN min on 2 CPU cores; CI runs it): YAHMP_SLOW=1")
+                    reason="slow (~35 min on 2 shared CPU cores; CI runs it): YAHMP_SLOW=1")
 def test_learning_smoke_standing_clip(tmp_path):
-    """The whole learning loop works and learns: ITERS PPO iterations (64 envs, C MuJoCo backend `--sim mujoco` on
-    both cores, SAMPLES samples) on one quiet standing clip, with the nominal env (mechanics gains, residual actions,
+    """The whole learning loop works and learns: 400 PPO iterations (64 envs, C MuJoCo backend `--sim mujoco` on
+    both cores, 614k samples) on one quiet standing clip, with the nominal env (mechanics gains, residual actions,
     reset perturbations, pushes, noise), give a policy whose mean action keeps episodes much longer than zero actions
     do and tracks the bodies better.
 
@@ -550,7 +550,12 @@ def test_learning_smoke_standing_clip(tmp_path):
     must learn gravity-compensating residuals (the knee residuals turn negative, i.e. toward extension). With the
     paper's initial std 1.0 the action-rate penalty (-0.1 x 0.02 x E|a_t - a_t-1|^2 = -0.12 per step) outweighs the
     tracking reward (at most +0.13 per step), so the first hundred iterations learn to fall sooner and recover only
-    once the std has shrunk: too long for a test; we use std 0.5. Measured (this test, seed 2): MEASURED."""
+    once the std has shrunk: too long for a test; we use std 0.5. Measured (this test, seed 2; CPU runs are
+    deterministic): zero actions 0.754 s, e_bodies^p 0.113 m (the same 0.754 s as on Warp's CPU device); trained mean
+    action after 300 iterations 0.908 s, 0.090 m; after 400: 0.974 s (1.29x), 0.093 m (-18 %). (The Warp version of
+    this test, 160 iterations over 2 ranks, reached 0.957 s and asserted > 0.80 s.) Wall time: 35 min for the
+    training on the 2-core machine shared with other jobs (load average 7-14); the PPO update dominates (see the
+    README's "Learning without a GPU")."""
     import os
     import subprocess
     import sys
@@ -559,12 +564,12 @@ def test_learning_smoke_standing_clip(tmp_path):
     write_clip(clips / "stand.npz", standing_qpos(250))
     run = tmp_path / "run"
     cmd = [sys.executable, str(Y.ROOT / "yahmp_ppo.py"), "--sim", "mujoco", "--motions", str(clips), "--num-envs",
-           "64", "--iterations", "ITERS", "--init-std", "0.5", "--seed", "2", "--device", "cpu", "--save-every", "1000",
+           "64", "--iterations", "400", "--init-std", "0.5", "--seed", "2", "--device", "cpu", "--save-every", "1000",
            "--log-every", "20", "--run-dir", str(run)]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1800, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=2700, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     ck = Y.read_checkpoint(str(run / "checkpoint.pt"))
-    assert ck["iteration"] == ITERS
+    assert ck["iteration"] == 400
     actor = Y.Actor(ck["meta"]["block_dim"], ck["meta"]["history"])
     actor.load_state_dict(ck["actor"])
 
@@ -581,8 +586,8 @@ def test_learning_smoke_standing_clip(tmp_path):
     print(f"episode length: zero actions {zero['episode/length_s']:.3f} s, trained mean action "
           f"{trained['episode/length_s']:.3f} s; e_bodies^p {zero['tracking/e_bodies_p']:.4f} -> "
           f"{trained['tracking/e_bodies_p']:.4f} m")
-    assert trained["episode/length_s"] >= LENX * zero["episode/length_s"], (zero, trained, res.stdout[-2000:])
-    assert trained["tracking/e_bodies_p"] < zero["tracking/e_bodies_p"], (zero, trained)
+    assert trained["episode/length_s"] >= 1.2 * zero["episode/length_s"], (zero, trained, res.stdout[-2000:])
+    assert trained["tracking/e_bodies_p"] <= 0.9 * zero["tracking/e_bodies_p"], (zero, trained)
 
 
 def test_benchmark_runs_on_cpu(clip_dir, capsys):
