@@ -5,6 +5,7 @@ Reimplements the nominal training pipeline of the YAHMP paper and every design a
     python yahmp_ppo.py                                   # nominal policy on the built-in motions (GPU)
     python yahmp_ppo.py --no-residual --history 20        # the "No residual" + "History-20" variant
     python yahmp_ppo.py --num-envs 8 --iterations 5 --device cpu --motions DIR   # a CPU smoke run (minutes)
+    python yahmp_ppo.py --sim mujoco --device cpu --num-envs 128 --init-std 0.5 # train on a CPU (C MuJoCo, all cores)
     python yahmp_ppo.py --benchmark                       # speed table (issue 7)
     python yahmp_ppo.py --resume runs/X/checkpoint.pt     # continue a run exactly
     python yahmp_ppo.py --export-onnx runs/X/checkpoint.pt  # ONNX actor for deployment
