@@ -2031,13 +2031,9 @@ def set_rng_state(s: dict, device: torch.device):
         torch.cuda.set_rng_state(s["cuda"], device)
 
 
-def main(args: Args):
-    if args.export_onnx:
-        print(f"wrote {export_onnx(args.export_onnx, args.overwrite)}")
-        return
-    validate(args)
-
-    # ---- distributed (torchrun): one process per GPU, envs split, gradients all-reduced ----
+def setup_device(args: Args) -> tuple[torch.device, int, int]:
+    """Distributed set-up (torchrun: one process per GPU, envs split, gradients all-reduced), the indexed device
+    written back into args, and torch's numerics/threads for it. Returns (device, rank, world_size)."""
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     if world_size > 1:
@@ -2055,34 +2051,78 @@ def main(args: Args):
     torch.backends.cudnn.benchmark = True
     if device.type == "cpu":  # Warp's CPU device is serial; one torch thread avoids oversubscribing small machines
         torch.set_num_threads(1)
+    return device, rank, world_size
 
-    # ---- resume / run directory ----
-    ckpt = None
-    if args.resume:
-        ckpt = read_checkpoint(args.resume)
-        if ckpt.get("format") != "yahmp-1":
-            raise SystemExit(f"error: {args.resume}: not a yahmp-1 checkpoint")
-        m = ckpt["meta"]
-        if m["joint_names"] != JOINT_NAMES or m["physics_dt"] != PHYSICS_DT or m["control_dt"] != CONTROL_DT:
-            raise SystemExit(f"error: {args.resume}: joint names or time steps differ from this model's")
-        keep = {"resume", "device", "run_dir", "overwrite", "save_every", "log_every", "benchmark"}
-        saved = ckpt["config"]
-        for k in DESIGN_FLAGS:  # a design flag on the command line must agree with the run's
-            given, default = getattr(args, k), getattr(Args, k)
-            if k in saved and given != default and given != saved[k]:
-                raise SystemExit(f"error: {args.resume}: --{k.replace('_', '-')} {given} differs from the checkpoint's "
-                                 f"{saved[k]}; a resumed run keeps its design (drop the flag, or start a new run)")
-        cli_iterations = args.iterations
-        for k, v in saved.items():  # the run continues with its own configuration
-            if k not in keep and hasattr(args, k):
-                setattr(args, k, v)
-        if cli_iterations != Args.iterations:  # --iterations on the command line: the new total
-            args.iterations = cli_iterations
-        own_dir = Path(args.resume).resolve().parent
-        if args.run_dir is None:
-            args.run_dir = str(own_dir)
-        if Path(args.run_dir).resolve() == own_dir:  # the run's own folder; another one only with --overwrite
-            args.overwrite = True
+
+def resume_config(args: Args) -> Optional[dict]:
+    """--resume: the checkpoint, read and checked; args take the run's own configuration (design flags given on the
+    command line must agree with it), the run's own folder by default. None without --resume."""
+    if not args.resume:
+        return None
+    ckpt = read_checkpoint(args.resume)
+    if ckpt.get("format") != "yahmp-1":
+        raise SystemExit(f"error: {args.resume}: not a yahmp-1 checkpoint")
+    m = ckpt["meta"]
+    if m["joint_names"] != JOINT_NAMES or m["physics_dt"] != PHYSICS_DT or m["control_dt"] != CONTROL_DT:
+        raise SystemExit(f"error: {args.resume}: joint names or time steps differ from this model's")
+    keep = {"resume", "device", "run_dir", "overwrite", "save_every", "log_every", "benchmark"}
+    saved = ckpt["config"]
+    for k in DESIGN_FLAGS:  # a design flag on the command line must agree with the run's
+        given, default = getattr(args, k), getattr(Args, k)
+        if k in saved and given != default and given != saved[k]:
+            raise SystemExit(f"error: {args.resume}: --{k.replace('_', '-')} {given} differs from the checkpoint's "
+                             f"{saved[k]}; a resumed run keeps its design (drop the flag, or start a new run)")
+    cli_iterations = args.iterations
+    for k, v in saved.items():  # the run continues with its own configuration
+        if k not in keep and hasattr(args, k):
+            setattr(args, k, v)
+    if cli_iterations != Args.iterations:  # --iterations on the command line: the new total
+        args.iterations = cli_iterations
+    own_dir = Path(args.resume).resolve().parent
+    if args.run_dir is None:
+        args.run_dir = str(own_dir)
+    if Path(args.run_dir).resolve() == own_dir:  # the run's own folder; another one only with --overwrite
+        args.overwrite = True
+    return ckpt
+
+
+def make_agent(args: Args, env: TrackingEnv, device: torch.device, world_size: int, rank: int,
+               ckpt: Optional[dict]):
+    """Actor (CleanRL init, policy head gain 0.01: the residual policy starts by playing the reference), critic and
+    Adam, identical on every rank; with --resume their exact state (and the sampler's, the RNG's). Returns
+    (actor, critic, optimizer, lr, start_iter, env_steps)."""
+    actor = layer_init(Actor(env.block_dim, args.history, init_std=args.init_std, future=args.future),
+                       head_gain=0.01).to(device)
+    critic = layer_init(Critic(env.block_dim, args.history, future=args.future), head_gain=1.0).to(device)
+    if world_size > 1:  # identical initial parameters on every rank
+        for p in list(actor.parameters()) + list(critic.parameters()) + list(actor.buffers()) + list(critic.buffers()):
+            torch.distributed.broadcast(p.data, 0)
+    optimizer = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=args.learning_rate)
+    lr, start_iter, env_steps = args.learning_rate, 0, 0
+    if ckpt is not None:
+        actor.load_state_dict(ckpt["actor"])
+        critic.load_state_dict(ckpt["critic"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        lr = ckpt.get("lr", lr)
+        start_iter, env_steps = ckpt["iteration"], ckpt["env_steps"]
+        if "sampler" in ckpt:
+            env.sampler.load_state_dict({k: v.to(device) for k, v in ckpt["sampler"].items()})
+        if "rng" in ckpt and rank == 0:
+            set_rng_state(ckpt["rng"], device)
+        env.reset()
+        print(f"resumed {args.resume} at iteration {start_iter}", flush=True)
+    return actor, critic, optimizer, lr, start_iter, env_steps
+
+
+def main(args: Args):
+    if args.export_onnx:
+        print(f"wrote {export_onnx(args.export_onnx, args.overwrite)}")
+        return
+    validate(args)
+
+    # ---- device, resume, run directory (checked now; made once the motions have loaded) ----
+    device, rank, world_size = setup_device(args)
+    ckpt = resume_config(args)
     run_dir = Path(args.run_dir or f"runs/{time.strftime('%Y%m%d-%H%M%S')}")
     is_main = rank == 0 and not args.benchmark
     if is_main:  # checked now; the folder is made once the motions have loaded (a failed start leaves nothing)
@@ -2109,27 +2149,8 @@ def main(args: Args):
         print(f"env: {env.N} worlds x {world_size} rank(s) on {args.device}, {env.lib.num_clips} clips "
               f"({env.lib.num_frames * CONTROL_DT:.0f} s), obs {env.obs_dim}, critic {env.critic_dim}, "
               f"ready in {time.time() - t0:.1f} s", flush=True)
-    actor = layer_init(Actor(env.block_dim, args.history, init_std=args.init_std, future=args.future),
-                       head_gain=0.01).to(device)
-    critic = layer_init(Critic(env.block_dim, args.history, future=args.future), head_gain=1.0).to(device)
+    actor, critic, optimizer, lr, start_iter, env_steps = make_agent(args, env, device, world_size, rank, ckpt)
     hf_stages = parse_hand_force_stages(args.hand_force_stages) if args.hand_force_stages else None
-    if world_size > 1:  # identical initial parameters on every rank
-        for p in list(actor.parameters()) + list(critic.parameters()) + list(actor.buffers()) + list(critic.buffers()):
-            torch.distributed.broadcast(p.data, 0)
-    optimizer = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()), lr=args.learning_rate)
-    lr, start_iter, env_steps = args.learning_rate, 0, 0
-    if ckpt is not None:
-        actor.load_state_dict(ckpt["actor"])
-        critic.load_state_dict(ckpt["critic"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        lr = ckpt.get("lr", lr)
-        start_iter, env_steps = ckpt["iteration"], ckpt["env_steps"]
-        if "sampler" in ckpt:
-            env.sampler.load_state_dict({k: v.to(device) for k, v in ckpt["sampler"].items()})
-        if "rng" in ckpt and rank == 0:
-            set_rng_state(ckpt["rng"], device)
-        env.reset()
-        print(f"resumed {args.resume} at iteration {start_iter}", flush=True)
 
     writer = None
     if is_main:
