@@ -69,7 +69,7 @@ def readme_commands() -> list[str]:
         for line in block.splitlines():
             pending = f"{pending}\n{line}" if pending else line
             try:
-                words = shlex.split(pending, comments=True)
+                words = shlex.split(pending.replace("\\\n", " "), comments=True)  # `\` continues a line
             except ValueError:  # an open quote: the command goes on
                 continue
             pending = ""
@@ -174,7 +174,7 @@ def test_readme_commands_run(tmp_path):
         if script in ("yahmp_ppo.py", "yahmp_teacher_student.py"):
             if "--resume" in args:
                 extra[extra.index("--iterations") + 1] = "2"  # one more iteration (the total)
-            elif "--export-onnx" not in args and "--benchmark" not in args:
+            elif "--export-onnx" not in args and "--benchmark" not in args and "--run-dir" not in args:
                 extra += ["--run-dir", RUN_DIRS.get(cmd, f"runs/cmd{i}")]
         if script == "yahmp_eval.py" and "--out" not in args:
             extra += ["--out", f"runs/eval{i}"]
