@@ -1732,19 +1732,24 @@ def checkpoint_meta(args: Args) -> dict:
             **({"future": args.future, "future_spacing": FUTURE_SPACING} if args.future > 0 else {})}
 
 
-def save_checkpoint(path: Path, payload: dict):
-    """Atomic and durable: a temporary file in the same directory, fsync, then os.replace (a crash leaves the old
-    checkpoint or the new one, never a torn file; a stale .tmp of a killed run is removed when the run starts)."""
-    tmp = path.with_name(path.name + ".tmp")
+def replace_atomic(path: Path, tmp: Path, write, mode: str):
+    """write(f) into `tmp` (same folder), fsync, then os.replace onto `path`: a crash leaves the old file or the new
+    one, never a torn file; `tmp` is removed if anything fails."""
     try:
-        with open(tmp, "wb") as f:
-            torch.save(payload, f)
+        with open(tmp, mode) as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def save_checkpoint(path: Path, payload: dict):
+    """Atomic and durable (replace_atomic); a stale checkpoint.pt.tmp of a killed run is removed when the run
+    starts."""
+    replace_atomic(path, path.with_name(path.name + ".tmp"), lambda f: torch.save(payload, f), "wb")
 
 
 def read_checkpoint(path: str) -> dict:
@@ -1980,17 +1985,8 @@ def check_writable(path: Path, what: str):
 
 
 def write_atomic(path: Path, text: str):
-    """A temporary file in the same folder, fsync, then os.replace: readers never see a partial file."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    """A text file written atomically (replace_atomic): readers never see a partial file."""
+    replace_atomic(path, path.with_name(f".{path.name}.{os.getpid()}.tmp"), lambda f: f.write(text), "w")
 
 
 def validate(args: Args):
