@@ -2045,8 +2045,10 @@ def setup_device(args: Args) -> tuple[torch.device, int, int]:
     # few batch shapes all run long (rollout, mini-batch). Physics is unaffected.
     torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
     torch.backends.cudnn.benchmark = True
-    if device.type == "cpu":  # Warp's CPU device is serial; one torch thread avoids oversubscribing small machines
-        torch.set_num_threads(1)
+    if device.type == "cpu":  # Warp's CPU device is serial: one torch thread avoids oversubscribing small machines.
+        # C MuJoCo (--sim mujoco) steps on its own pool, idle while torch runs: the PPO update gets every core
+        # (2 cores: update 4.2 -> 2.4 s per iteration of 256 envs, README "Learning without a GPU")
+        torch.set_num_threads(torch.get_num_threads() if args.sim == "mujoco" and world_size == 1 else 1)
     return device, rank, world_size
 
 

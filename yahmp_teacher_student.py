@@ -2519,8 +2519,9 @@ def main(args: Args):
     # few batch shapes all run long (rollout, mini-batch). Physics is unaffected.
     torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
     torch.backends.cudnn.benchmark = True
-    if torch.device(args.device).type == "cpu":  # Warp's CPU device is serial; one torch thread avoids oversubscribing
-        torch.set_num_threads(1)
+    if torch.device(args.device).type == "cpu":  # Warp's CPU device is serial: one torch thread (no oversubscribing);
+        # C MuJoCo (--sim mujoco) steps on its own pool, idle while torch runs: the PPO update gets every core
+        torch.set_num_threads(torch.get_num_threads() if args.sim == "mujoco" and world_size == 1 else 1)
 
     # ---- resume: a teacher checkpoint continues the teacher stage (then the student, with --stage both), a
     # student checkpoint (yahmp-1) the student stage; the run continues with its own configuration ----
