@@ -104,7 +104,8 @@ class Args:
     """skip the figures (tables and summary only)"""
     curves: str = ""
     """a training run directory: write <out>/curves.png (episode length, return, e_bodies^p, action std against env
-    steps, from its tensorboard events) and exit; no policy needed"""
+    steps, from its tensorboard events), and <out>/clips.png for a library with per-clip scalars, then exit; no
+    policy needed"""
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -1834,6 +1835,41 @@ def write_curves(run_dir: str, out: Path) -> Path:
     fig.tight_layout()
     out.mkdir(parents=True, exist_ok=True)
     path, tmp = out / "curves.png", out / "curves.tmp.png"
+    fig.savefig(tmp, dpi=80)
+    plt.close(fig)
+    os.replace(tmp, path)
+    write_clip_curves(acc, run, cfg, per_iteration, out, plt)
+    return path
+
+
+CLIP_CURVES = [("episode_length_s", "episode length (s)"), ("e_bodies_p", "e_bodies^p (m)"),
+               ("step_share", "share of env steps"), ("sampling_prob", "reset sampling probability")]
+
+
+def write_clip_curves(acc, run: Path, cfg: dict, per_iteration: int, out: Path, plt) -> Optional[Path]:
+    """The adaptive sampler at work: the clip/<name>/* scalars (logged for small libraries) as <out>/clips.png, one
+    line per clip and one panel per CLIP_CURVES quantity, a moving mean over 20 iterations. None without them."""
+    tags = acc.Tags().get("scalars", [])
+    names = sorted({t.split("/")[1] for t in tags if t.startswith("clip/") and t.endswith("/sampling_prob")})
+    if not names:
+        return None
+    fig, axes = plt.subplots(1, len(CLIP_CURVES), figsize=(4 * len(CLIP_CURVES), 3.4))
+    for ax, (key, label) in zip(axes, CLIP_CURVES):
+        for name in names:
+            ev = acc.Scalars(f"clip/{name}/{key}")
+            x = np.array([e.step * per_iteration for e in ev], float)
+            y = np.array([e.value for e in ev], float)
+            ok = np.isfinite(y)
+            k = np.ones(min(20, max(int(ok.sum()), 1)))
+            smooth = np.convolve(np.where(ok, y, 0.0), k, "same") / np.maximum(np.convolve(ok, k, "same"), 1)
+            ax.plot(x, np.where(np.convolve(ok, k, "same") > 0, smooth, np.nan), lw=1.1, label=name)
+        ax.set_xlabel("env steps")
+        ax.set_title(label, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"{run.name}: per clip, {cfg['num_envs']} envs", fontsize=10)
+    fig.tight_layout()
+    path, tmp = out / "clips.png", out / "clips.tmp.png"
     fig.savefig(tmp, dpi=80)
     plt.close(fig)
     os.replace(tmp, path)

@@ -579,12 +579,12 @@ class AdaptiveSampler:
         self.refresh()
 
     def record_failures(self, clip: torch.Tensor, frame: torch.Tensor, failed: torch.Tensor):
-        """Accumulate this step's failures (bool mask (N,)) at their (clip, frame); no host sync."""
+        """Accumulate this step's failures (bool mask (N,)) at their (clip, frame); no host sync. (The env counts
+        the steps in steps_since_refresh outside this call: on a GPU it runs inside a replayed CUDA graph.)"""
         w = failed.float()
         self.clip_fail_count.index_add_(0, clip, w)
         self.frame_fail_count.index_add_(0, self.lib.clip_start[clip] + frame, w)
         self.failures.index_add_(0, clip, w)
-        self.steps_since_refresh += 1
 
     def refresh(self):
         """Fold the step counts into the EMAs (alpha per step) and rebuild the cumulative sums."""
@@ -603,8 +603,8 @@ class AdaptiveSampler:
             rest = torch.where(over, torch.zeros_like(p), p)
             scale = (1.0 - self.cap * over.sum()) / rest.sum().clamp(min=1e-12)
             p = torch.where(over, torch.full_like(p, self.cap), rest * scale)
-        self.clip_prob = p
-        self.clip_cdf = torch.cumsum(p, 0)
+        self._keep("clip_prob", p)
+        self._keep("clip_cdf", torch.cumsum(p, 0))
         # forward-looking smoothing inside each clip: s[f] = fail[f] + 0.8 fail[f+1] + 0.64 fail[f+2]
         s = self.frame_fail.clone()
         for j, kw in enumerate(self.kernel[1:], start=1):
@@ -613,8 +613,15 @@ class AdaptiveSampler:
             same = torch.zeros_like(s, dtype=torch.bool)
             same[:-j] = self.lib.frame_clip[j:] == self.lib.frame_clip[:-j]
             s += kw * torch.where(same, shifted, torch.zeros_like(s))
-        self.frame_smooth = s
-        self.frame_cdf = torch.cumsum(s.double(), 0)  # float64: many frames
+        self._keep("frame_smooth", s)
+        self._keep("frame_cdf", torch.cumsum(s.double(), 0))  # float64: many frames
+
+    def _keep(self, name: str, value: torch.Tensor):
+        """Set a sampling table; after the first time in place (the env step's CUDA graphs hold its address)."""
+        if hasattr(self, name):
+            getattr(self, name).copy_(value)
+        else:
+            setattr(self, name, value)
 
     def phase_prob(self, c: int) -> torch.Tensor:
         """Phase distribution over the start frames of clip c (all but the last frame); for tests and stats."""
@@ -901,6 +908,9 @@ class MujocoWorlds:
 # ======================================================================================================
 # ENVIRONMENT: batched G1 tracking on MuJoCo Warp, torch views of the Warp arrays
 # ======================================================================================================
+PER_CLIP_SCALARS = 16  # libraries of up to this many clips log clip/<name>/* curves (all sizes: clip_stats.csv)
+
+
 class TrackingEnv:
     """num_envs G1 robots tracking clips of the motion library. One control step (50 Hz) = 4 physics
     substeps (CUDA graph on GPU). All state lives on the device; no Python loop over environments."""
@@ -1009,6 +1019,7 @@ class TrackingEnv:
         self.hf_offset = torch.zeros(N, 3, **f32)
         self.hf_frac = torch.zeros(N, **f32)
         self.hf_frac_lo, self.hf_frac_span = 0.05, 0.2  # fraction U(0.05, 0.25); --hand-force-stages changes it
+        self._hf_frac_range = torch.tensor([0.05, 0.2], **f32)  # (lo, span) on the device (the step graphs read it)
         self.hf_force = torch.zeros(N, 3, **f32)  # the force applied this step (world)
         self.hand_ids = torch.tensor([body_names.index(f"{s}_wrist_yaw_link") for s in ("left", "right")], device=dev)
         palm = [mjm.site_pos[mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SITE, s)] for s in ("left_palm", "right_palm")]
@@ -1023,6 +1034,8 @@ class TrackingEnv:
         self._stats_sum = None  # (len(stats),) the same sums stacked in the dict's key order (one add per step)
         self.max_contacts = torch.zeros((), dtype=torch.float64, device=dev)  # max over steps of contacts/world
         self.ep_terms = torch.zeros(N, len(REWARDS), **f32)  # weighted reward terms of the running episodes
+        # per clip: ended episodes, their steps, env steps, e_bodies^p sum (clip/<name>/* scalars of small libraries)
+        self.clip_sums = torch.zeros(self.lib.num_clips, 4, dtype=torch.float64, device=dev)
         self.timing = None  # dict name -> seconds, only in --benchmark mode
         self._num_envs_t = torch.tensor(float(N), device=dev)
         # reset and push ranges (DR table, tab:appendix_dr) as device constants: no host-to-device copy inside the step
@@ -1037,6 +1050,7 @@ class TrackingEnv:
         self._randomize_model()
         # ---- physics: warm up (loads the kernels), then capture CUDA graphs ----
         self.graph_physics = self.graph_kin = None
+        self.step_graphs, self._eager_steps = None, 0  # the step's torch parts as CUDA graphs (step())
         self._physics()
         if self.cuda:
             import gc
@@ -1379,6 +1393,7 @@ class TrackingEnv:
     def set_hand_force_range(self, lo: float, hi: float):
         """Feasible-force fraction U(lo, hi) of the hand-force events that start from now on (--hand-force-stages)."""
         self.hf_frac_lo, self.hf_frac_span = lo, hi - lo
+        self._hf_frac_range.copy_(torch.tensor([lo, hi - lo]))
 
     def _hand_force(self):
         """Events on one hand: duration U(0.5, 2) s, cooldown U(0, 0.5) s, trapezoid ramps (a quarter of the
@@ -1395,7 +1410,8 @@ class TrackingEnv:
         self.hf_side.copy_(torch.where(new, torch.randint(0, 2, (N,), device=dev), self.hf_side))
         self.hf_dir.copy_(torch.where(new[:, None], d, self.hf_dir))
         self.hf_offset.copy_(torch.where(new[:, None], 0.02 * (2 * torch.rand(N, 3, device=dev) - 1), self.hf_offset))
-        self.hf_frac.copy_(torch.where(new, self.hf_frac_lo + self.hf_frac_span * torch.rand(N, device=dev),
+        lo, span = self._hf_frac_range
+        self.hf_frac.copy_(torch.where(new, lo + span * torch.rand(N, device=dev),
                                        self.hf_frac))
         t, dur = self.hf_time, self.hf_dur
         ramp = torch.clamp(torch.minimum(t, dur - t) / (0.25 * dur), 0.0, 1.0)
@@ -1414,10 +1430,48 @@ class TrackingEnv:
     def step(self, action: torch.Tensor):
         """Apply a (N, 29), advance 4 substeps, compute reward / terminations, reset done envs.
         Returns obs (N, obs_dim), critic_obs (N, critic_dim), reward (N,), terminated (N,), truncated (N,),
-        terminal_critic_obs (N, critic_dim) (the critic input of the state before reset, for time-out bootstraps)."""
+        terminal_critic_obs (N, critic_dim) (the critic input of the state before reset, for time-out bootstraps).
+        On a GPU the torch parts between the physics graphs are CUDA graphs from the third step on (captured from
+        the same methods: _before_physics, _after_physics, _observe); the returned tensors are the caller's own."""
         if self.timing is not None:
             self._t_last = time.perf_counter()
+        if self.cuda and self.step_graphs is None and self._eager_steps >= 2:
+            try:
+                self.step_graphs = self._capture_step_graphs()
+            except RuntimeError as e:  # e.g. an op a fork added that cannot be captured: the eager step still works
+                print(f"warning: the env step's CUDA graphs could not be captured, stepping eagerly: {e}", flush=True)
+                self.step_graphs = ()
+        self.sampler.steps_since_refresh += 1
+        if self.step_graphs:
+            before, after, observe = self.step_graphs
+            self._graph_action.copy_(action.detach())
+            before.replay()
+            self._tick("obs_reward_reset")
+            self.physics()
+            self._tick("physics")
+            after.replay()
+            self._tick("obs_reward_reset")
+            self.kinematics()
+            self._tick("physics")
+            observe.replay()
+            self._tick("observation")
+            self._ref_key = None  # clip/frame changed inside the graphs: their version counters did not move
+            return tuple(t.clone() for t in self._graph_out)
+        self._eager_steps += 1
         action = action.detach()
+        self._before_physics(action)
+        self._tick("obs_reward_reset")
+        self.physics()
+        self._tick("physics")
+        reward, terminated, truncated, terminal_critic, done = self._after_physics(action)
+        self.kinematics()
+        self._tick("physics")
+        obs, critic = self._observe(done)
+        self._tick("observation")
+        return obs, critic, reward, terminated, truncated, terminal_critic
+
+    def _before_physics(self, action: torch.Tensor):
+        """History shift, joint targets, pushes and hand forces of this control step."""
         if self.H > 0:  # the block the policy acted on joins the history (b_{t-H+1} .. b_t for the next step)
             self.history_buf.copy_(torch.cat([self.history_buf[:, 1:], self.cur_block[:, None]], 1))
         self.ctrl.copy_(self.joint_targets(action))
@@ -1426,9 +1480,10 @@ class TrackingEnv:
         if self.args.hand_force:
             self._hand_force()
         self.overflow.zero_()  # Warp's bitmask is sticky: per control step here
-        self._tick("obs_reward_reset")
-        self.physics()
-        self._tick("physics")
+
+    def _after_physics(self, action: torch.Tensor):
+        """Reward, terminations, statistics, the terminal critic input, then the reset of the done envs.
+        Returns (reward, terminated, truncated, terminal_critic, done)."""
         self.frame += 1
         self.episode_step += 1
 
@@ -1473,30 +1528,62 @@ class TrackingEnv:
             self._stats_sum = torch.zeros(len(step_stats), dtype=torch.float64, device=self.device)
             self.stats = dict(zip(step_stats, self._stats_sum.unbind()))
         self._stats_sum += torch.stack(list(step_stats.values())).double()
+        per_clip = torch.stack([donef, donef * self.episode_step, (~bad).float(),
+                                torch.where(bad, 0.0, errs["e_bodies_p"])], -1)
+        self.clip_sums.index_add_(0, self.clip, per_clip.double())
         self.max_contacts.copy_(torch.maximum(self.max_contacts, self.nacon[0].double() / self.N))
         self._tick("obs_reward_reset")
 
-        # critic input of the pre-reset state (bootstrap of time-outs), then reset, then the new observation
+        # critic input of the pre-reset state (bootstrap of time-outs), then reset (the caller runs the kinematics)
         terminal_critic = self.assemble(self.current_block())[1]
         self._tick("observation")
         self._reset_mask(done)
         self._tick("obs_reward_reset")
-        self.kinematics()
-        self._tick("physics")
+        return reward, terminated, truncated, terminal_critic, done
+
+    def _observe(self, done: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The new observation after the reset's kinematics: (actor input, critic input)."""
         block = self._fill_history(done)
-        obs, critic = self.assemble(block)
-        self._tick("observation")
-        return obs, critic, reward, terminated, truncated, terminal_critic
+        return self.assemble(block)
+
+    def _capture_step_graphs(self) -> tuple:
+        """Capture _before_physics, _after_physics and _observe as three CUDA graphs on the stream torch shares with
+        Warp (their inputs and outputs keep fixed addresses; random draws advance per replay). Run eagerly twice
+        first (allocator, cuBLAS/cuDNN state, the statistics' layout). Returns (before, after, observe)."""
+        stream = torch.cuda.current_stream(self.device)
+        torch.cuda.synchronize(self.device)
+        graphs = [torch.cuda.CUDAGraph() for _ in range(3)]
+        self._graph_action = torch.zeros(self.N, 29, device=self.device)
+        timing, self.timing = self.timing, None  # no timing ticks (host syncs) inside a capture
+        try:
+            self._ref_key = None  # each graph decodes the reference it reads (no tensor of an eager step)
+            with torch.cuda.graph(graphs[0], stream=stream):
+                self._before_physics(self._graph_action)
+            self._ref_key = None
+            with torch.cuda.graph(graphs[1], stream=stream):
+                reward, terminated, truncated, terminal_critic, done = self._after_physics(self._graph_action)
+            self._ref_key = None
+            with torch.cuda.graph(graphs[2], stream=stream):
+                obs, critic = self._observe(done)
+        finally:
+            self.timing = timing
+        self._ref_key = None
+        self._graph_out = (obs, critic, reward, terminated, truncated, terminal_critic)
+        return tuple(graphs)
 
     def read_stats(self) -> dict[str, float]:
         """Tensorboard scalars of the statistics since the last call (one host sync; logging only), then cleared:
-        termination/* per episode, tracking/* per env step, reward/<term> weighted sum per episode."""
+        termination/* per episode, tracking/* per env step, reward/<term> weighted sum per episode; for a library
+        of at most PER_CLIP_SCALARS clips also clip/<name>/{episode_length_s, e_bodies_p, step_share,
+        sampling_prob} (the adaptive sampler at work; NaN where no episode of the clip ended)."""
         if not self.stats:
             return {}
-        values = torch.cat([self._stats_sum, self.max_contacts[None]]).tolist()
+        values = torch.cat([self._stats_sum, self.max_contacts[None], self.clip_sums.flatten(),
+                            self.sampler.clip_prob.double()]).tolist()
         s = dict(zip([*self.stats, "max_contacts"], values))
         self._stats_sum.zero_()
         self.max_contacts.zero_()
+        self.clip_sums.zero_()
         n_ep, steps = max(s["episodes"], 1.0), max(s["steps"], 1.0)
         out = {"episode/length_s": s["episode_len"] / n_ep * CONTROL_DT, "episode/count": s["episodes"],
                "env/nan_resets": s["nan_resets"], "env/overflow_resets": s["overflow_resets"],
@@ -1507,6 +1594,14 @@ class TrackingEnv:
                 out[k] = v / n_ep
             elif k.startswith("tracking/"):
                 out[k] = v / steps
+        C = self.lib.num_clips
+        if C <= PER_CLIP_SCALARS:
+            per_clip = np.array(values[len(s):len(s) + 4 * C]).reshape(C, 4)
+            for name, (n_ep, ep_steps, clip_steps, e_sum), p in zip(self.lib.names, per_clip, values[len(s) + 4 * C:]):
+                out[f"clip/{name}/episode_length_s"] = ep_steps / n_ep * CONTROL_DT if n_ep else float("nan")
+                out[f"clip/{name}/e_bodies_p"] = e_sum / clip_steps if clip_steps else float("nan")
+                out[f"clip/{name}/step_share"] = clip_steps / steps
+                out[f"clip/{name}/sampling_prob"] = p
         return out
 
 

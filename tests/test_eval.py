@@ -382,5 +382,14 @@ def test_curves_from_tensorboard_events(tmp_path):
     E.main(E.Args(curves=str(run), out=str(tmp_path / "out")))
     png = tmp_path / "out" / "curves.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and not (tmp_path / "out" / "curves.tmp.png").exists()
+    assert not (tmp_path / "out" / "clips.png").exists()  # no per-clip scalars in this run
+    w = SummaryWriter(str(run))  # a small library's run also logs clip/<name>/* (NaN: no episode ended)
+    for it in range(1, 6):
+        for name in ["squat", "walk"]:
+            for key, _ in E.CLIP_CURVES:
+                w.add_scalar(f"clip/{name}/{key}", float("nan") if it == 2 else 0.1 * it, it)
+    w.close()
+    E.main(E.Args(curves=str(run), out=str(tmp_path / "out")))
+    assert (tmp_path / "out" / "clips.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(E.EvalError, match="not a training run directory"):
         E.write_curves(str(tmp_path), tmp_path / "out2")

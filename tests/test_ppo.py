@@ -321,10 +321,43 @@ def test_read_stats_names_every_tensorboard_tag(env):
                                           "timeout_max_len"]]
     tags += [f"tracking/{k}" for k in ["e_base_p", "e_base_R", "e_bodies_p", "e_bodies_R", "e_q", "e_qd"]]
     tags += [f"reward/{k}" for k in PAPER_REWARDS]
-    assert sorted(s) == sorted(tags)
+    per_clip = [f"clip/{n}/{k}" for n in env.lib.names
+                for k in ["episode_length_s", "e_bodies_p", "step_share", "sampling_prob"]]  # a small library
+    assert sorted(s) == sorted(tags + per_clip)
     assert 10 < s["env/contacts_per_world"] < 40 and s["env/nan_resets"] == 0
     assert all(0 <= s[f"tracking/{k}"] < 5 for k in ["e_base_p", "e_bodies_p", "e_q"])
+    # the per-clip figures add up to the library's: step shares to 1, their weighted errors to the mean error
+    share = {n: s[f"clip/{n}/step_share"] for n in env.lib.names}
+    assert sum(share.values()) == pytest.approx(1.0)
+    assert sum(share[n] * s[f"clip/{n}/e_bodies_p"] for n in share if share[n] > 0) == \
+        pytest.approx(s["tracking/e_bodies_p"], rel=1e-6)  # float32 vs float64 sums
+    assert sum(s[f"clip/{n}/sampling_prob"] for n in share) == pytest.approx(1.0, abs=1e-6)
     assert env.read_stats()["episode/count"] == 0  # cleared by the read
+
+
+def test_per_clip_episode_lengths_are_the_ended_episodes_of_that_clip(env):
+    """clip/<name>/episode_length_s: the mean length of the episodes of that clip that ended since the last read
+    (NaN for a clip with none); a large library logs no per-clip scalars (clip_stats.csv has them)."""
+    env.reset()
+    env.read_stats()
+    env.clip[:] = 0
+    env.clip[: N_ENVS // 2] = 1
+    env.episode_step[:] = 7
+    env.qpos[: N_ENVS // 2, 2] += 1.0  # clip 1's robots 1 m above their pelvis reference: they fail this step
+    env.kinematics()
+    env.step(torch.zeros(N_ENVS, 29))
+    s = env.read_stats()
+    names = env.lib.names
+    assert s[f"clip/{names[1]}/episode_length_s"] == pytest.approx(8 * 0.02)
+    assert np.isnan(s[f"clip/{names[2]}/episode_length_s"]) and np.isnan(s[f"clip/{names[2]}/e_bodies_p"])
+    assert s[f"clip/{names[1]}/step_share"] == pytest.approx(0.5)
+    old = Y.PER_CLIP_SCALARS
+    try:
+        Y.PER_CLIP_SCALARS = 2
+        env.step(torch.zeros(N_ENVS, 29))
+        assert not any(k.startswith("clip/") for k in env.read_stats())
+    finally:
+        Y.PER_CLIP_SCALARS = old
 
 
 def test_terminations_trigger_at_thresholds(env):

@@ -373,7 +373,7 @@ def test_copied_code_is_yahmp_ppo_verbatim():
             continue
         assert inspect.getsource(getattr(P, name)) == inspect.getsource(getattr(TS, name)), name
     for k in ["JOINT_NAMES", "TRACKED_BODIES", "EVAL_BODIES", "PHYSICS_DT", "DECIMATION", "PRIVILEGED_DIM",
-              "FUTURE_SPACING"]:
+              "FUTURE_SPACING", "PER_CLIP_SCALARS"]:
         assert getattr(P, k) == getattr(TS, k), k
     table = lambda mod: {k: (fn.__name__, w, s) for k, (fn, w, s) in mod.REWARDS.items()}  # noqa: E731
     assert table(P) == table(TS)
