@@ -1989,6 +1989,17 @@ def write_atomic(path: Path, text: str):
     replace_atomic(path, path.with_name(f".{path.name}.{os.getpid()}.tmp"), lambda f: f.write(text), "w")
 
 
+def prepare_run_dir(run_dir: Path, args: Args):
+    """Makes the run folder, removes a checkpoint write left there by a run killed while saving (checkpoint.pt
+    itself is whole: os.replace) and writes the run's config.json (atomically)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    stale = run_dir / "checkpoint.pt.tmp"
+    if stale.exists():
+        stale.unlink()
+        print(f"removed {stale} (a checkpoint write that did not finish)", flush=True)
+    write_atomic(run_dir / "config.json", json.dumps(dataclasses.asdict(args), indent=2))
+
+
 def validate(args: Args):
     if args.iterations < 1:
         raise SystemExit(f"error: --iterations must be >= 1 (got {args.iterations})")
@@ -2137,13 +2148,7 @@ def main(args: Args):
     t0 = time.time()
     env = TrackingEnv(dataclasses.replace(args, num_envs=args.num_envs // world_size))
     if is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        stale = run_dir / "checkpoint.pt.tmp"
-        if stale.exists():  # left by a run killed while saving; checkpoint.pt itself is whole (os.replace)
-            stale.unlink()
-            print(f"removed {stale} (a checkpoint write that did not finish)", flush=True)
-        write_atomic(run_dir / "config.json", json.dumps(dataclasses.asdict(args), indent=2))
-    if is_main:
+        prepare_run_dir(run_dir, args)
         print(f"env: {env.N} worlds x {world_size} rank(s) on {args.device}, {env.lib.num_clips} clips "
               f"({env.lib.num_frames * CONTROL_DT:.0f} s), obs {env.obs_dim}, critic {env.critic_dim}, "
               f"ready in {time.time() - t0:.1f} s", flush=True)

@@ -357,7 +357,8 @@ def test_short_run_both_stages(motions, tmp_path, capsys):
 
 # ------------------------------------------------------------------------------------------------ the copy
 SHARED = ["TrackingEnv", "MujocoWorlds", "MotionLibrary", "AdaptiveSampler", "load_clip", "resolve_motion_paths",
-          "Normalizer", "HistoryEncoder", "mlp", "Actor", "Critic", "compute_gae", "checkpoint_meta", "save_checkpoint", "replace_atomic", "write_atomic",
+          "Normalizer", "HistoryEncoder", "mlp", "Actor", "Critic", "compute_gae", "checkpoint_meta", "save_checkpoint",
+          "replace_atomic", "write_atomic", "prepare_run_dir",
           "export_onnx", "load_model", "actuation_profile", "obs_layout", "seed_everything", "rng_state",
           "set_rng_state", "ppo_loss", "FutureEncoder", "future_commands", "parse_hand_force_stages",
           "hand_force_range"]
