@@ -1697,6 +1697,21 @@ def teacher_input(obs: torch.Tensor, critic_obs: torch.Tensor, future: Optional[
     return torch.cat(parts, -1)
 
 
+@dataclass(frozen=True)
+class TeacherInput:
+    """A teacher's input settings: its future commands (count, spacing in frames) and history length. Called on an
+    env's actor and critic inputs, it returns the teacher's input (teacher_input) with the future commands of
+    (clip, frame) (default: the env's current state)."""
+    future: int
+    spacing: int
+    history: int
+
+    def __call__(self, env: "TrackingEnv", obs: torch.Tensor, critic_obs: torch.Tensor,
+                 clip: Optional[torch.Tensor] = None, frame: Optional[torch.Tensor] = None) -> torch.Tensor:
+        fut = future_commands(env, self.future, self.spacing, clip, frame) if self.future > 0 else None
+        return teacher_input(obs, critic_obs, fut, env.block_dim, env.H, self.history)
+
+
 class FutureEncoder(nn.Module):
     """Small 1D temporal conv net over the K future command blocks (--future's and the teacher's motion encoder):
     Conv1d(command->32, k4, s2), ELU, Conv1d(32->16, k2, s1), ELU, flatten, Linear->64, ELU for K >= 6; the
@@ -2270,62 +2285,60 @@ def stage_args(args: Args, stage: str) -> Args:
     return args
 
 
-def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size: int = 1,
-                ckpt: Optional[dict] = None, teacher_source=None, on_ready=None):
-    """One PPO run (yahmp_ppo.py's training loop): stage "teacher" (TeacherActor on privileged inputs, the
-    asymmetric critic) or "student" (the deployable Actor, PPO + lambda KL(student || frozen teacher)) into
-    run_dir. Returns the checkpoint path it wrote (with --benchmark, where nothing is written, the teacher's
-    weights in memory). on_ready() is called once the environment (and so the motion library) has loaded, before
-    anything is written."""
+def resolve_stage(args: Args, stage: str, teacher_source, device: torch.device):
+    """What a stage trains on. Returns (args, teacher, teacher_obs, fmt, meta, obs_dim): the stage's configuration
+    (stage_args; the student's names its teacher), the frozen teacher (student stage, checked against it; None for
+    the teacher stage), the teacher's input (TeacherInput), the checkpoint's format and meta, and the width of the
+    input the policy acts on."""
     args = stage_args(args, stage)
-    device = resolve_device(args.device)
-    is_main = rank == 0 and not args.benchmark
-    # ---- the frozen teacher (student stage), checked against this environment before anything is built ----
-    teacher = None
-    if stage == "student":
-        teacher, tmeta = load_teacher(teacher_source, args, device)
-        if not isinstance(teacher_source, dict):  # the student's config names its teacher
-            args = dataclasses.replace(args, teacher=str(teacher_source))
     if stage == "teacher":  # the teacher's input: [c_t, p_t, privileged, history, future] (teacher_layout)
-        future, spacing, teacher_H = args.teacher_future, args.teacher_future_spacing, args.history
-        fmt, meta = TEACHER_FORMAT, teacher_meta(args)
-        obs_dim = teacher_layout(args.ref_vel, args.history, future)["teacher_obs_dim"]
-    else:  # the student's input: yahmp_ppo.py's actor input; the teacher's future settings from its checkpoint
-        future, spacing, teacher_H = tmeta["teacher_future"], tmeta["teacher_future_spacing"], tmeta["history"]
-        fmt, meta = "yahmp-1", checkpoint_meta(args)
-        obs_dim = obs_layout(args.ref_vel, args.history, args.future)["obs_dim"]
+        teacher_obs = TeacherInput(args.teacher_future, args.teacher_future_spacing, args.history)
+        obs_dim = teacher_layout(args.ref_vel, args.history, args.teacher_future)["teacher_obs_dim"]
+        return args, None, teacher_obs, TEACHER_FORMAT, teacher_meta(args), obs_dim
+    teacher, tmeta = load_teacher(teacher_source, args, device)
+    if not isinstance(teacher_source, dict):  # the student's config names its teacher
+        args = dataclasses.replace(args, teacher=str(teacher_source))
+    # the student's input: yahmp_ppo.py's actor input; the teacher's future settings from its checkpoint
+    teacher_obs = TeacherInput(tmeta["teacher_future"], tmeta["teacher_future_spacing"], tmeta["history"])
+    obs_dim = obs_layout(args.ref_vel, args.history, args.future)["obs_dim"]
+    return args, teacher, teacher_obs, "yahmp-1", checkpoint_meta(args), obs_dim
 
-    def teacher_obs(obs, critic_obs, clip=None, frame=None):
-        """The teacher's input from the env's actor and critic inputs and the future commands of (clip, frame)
-        (default: the env's current state)."""
-        fut = future_commands(env, future, spacing, clip, frame) if future > 0 else None
-        return teacher_input(obs, critic_obs, fut, env.block_dim, args.history, teacher_H)
 
-    if args.num_envs % world_size:
-        raise SystemExit(f"error: --num-envs {args.num_envs} does not split over {world_size} ranks")
-    if (args.num_envs // world_size * args.num_steps) % args.num_minibatches:
-        raise SystemExit("error: each rank's num_envs x num_steps must be divisible by --num-minibatches")
-    seed_everything(args.seed + rank)
-
-    # ---- environment, agent, optimizer ----
+def open_stage(args: Args, stage: str, run_dir: Path, world_size: int, is_main: bool, obs_dim: int, on_ready=None):
+    """The stage's environment (this rank's share of the envs); on the main rank, once the motions have loaded (a
+    failed start leaves nothing behind), on_ready(), the stage folder (prepare_run_dir), the console line and the
+    stage's tensorboard writer. Returns (env, writer); writer is None on the other ranks and with --benchmark."""
     t0 = time.time()
     env = TrackingEnv(dataclasses.replace(args, num_envs=args.num_envs // world_size))
-    if is_main:  # the motions loaded: now the stage folder (a failed start leaves nothing behind)
-        if on_ready is not None:
-            on_ready()
-        prepare_run_dir(run_dir, args)
-    if is_main:
-        print(f"[{stage}] env: {env.N} worlds x {world_size} rank(s) on {args.device}, {env.lib.num_clips} clips "
-              f"({env.lib.num_frames * CONTROL_DT:.0f} s), actor input {obs_dim}, critic {env.critic_dim}, "
-              f"ready in {time.time() - t0:.1f} s", flush=True)
-    if stage == "teacher":  # privileged teacher actor; the student is yahmp_ppo.py's deployable Actor
-        net = TeacherActor(env.block_dim, args.history, env.command_dim, future, init_std=args.init_std)
+    if not is_main:
+        return env, None
+    if on_ready is not None:
+        on_ready()
+    prepare_run_dir(run_dir, args)
+    print(f"[{stage}] env: {env.N} worlds x {world_size} rank(s) on {args.device}, {env.lib.num_clips} clips "
+          f"({env.lib.num_frames * CONTROL_DT:.0f} s), actor input {obs_dim}, critic {env.critic_dim}, "
+          f"ready in {time.time() - t0:.1f} s", flush=True)
+    from torch.utils.tensorboard import SummaryWriter
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text("config", "\n".join(f"{k}: {v}" for k, v in dataclasses.asdict(args).items()))
+    return env, writer
+
+
+def make_agent(args: Args, env: TrackingEnv, device: torch.device, world_size: int, rank: int,
+               ckpt: Optional[dict], stage: str):
+    """yahmp_ppo.py's make_agent with the stage's actor: the privileged TeacherActor (stage "teacher") or
+    yahmp_ppo.py's deployable Actor (CleanRL init, policy head gain 0.01: the residual policy starts by playing the
+    reference); critic and Adam, identical on every rank; with --resume their exact state (and the sampler's, the
+    RNG's). Returns (actor, critic, optimizer, lr, start_iter, env_steps)."""
+    # TEACHER-STUDENT: the teacher stage's actor acts on the privileged teacher input
+    if stage == "teacher":
+        net = TeacherActor(env.block_dim, args.history, env.command_dim, args.teacher_future, init_std=args.init_std)
         actor = layer_init(net, head_gain=0.01).to(device)
     else:
         actor = layer_init(Actor(env.block_dim, args.history, init_std=args.init_std, future=args.future),
                            head_gain=0.01).to(device)
+    # end TEACHER-STUDENT
     critic = layer_init(Critic(env.block_dim, args.history, future=args.future), head_gain=1.0).to(device)
-    hf_stages = parse_hand_force_stages(args.hand_force_stages) if args.hand_force_stages else None
     if world_size > 1:  # identical initial parameters on every rank
         for p in list(actor.parameters()) + list(critic.parameters()) + list(actor.buffers()) + list(critic.buffers()):
             torch.distributed.broadcast(p.data, 0)
@@ -2342,13 +2355,50 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
         if "rng" in ckpt and rank == 0:
             set_rng_state(ckpt["rng"], device)
         env.reset()
+        # TEACHER-STUDENT: the stage on the console
         print(f"[{stage}] resumed {args.resume} at iteration {start_iter}", flush=True)
+        # end TEACHER-STUDENT
+    return actor, critic, optimizer, lr, start_iter, env_steps
 
-    writer = None
-    if is_main:
-        from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(str(run_dir))
-        writer.add_text("config", "\n".join(f"{k}: {v}" for k, v in dataclasses.asdict(args).items()))
+
+def teacher_targets(teacher: Optional[TeacherActor], teacher_obs: TeacherInput, env: TrackingEnv, flat: dict,
+                    buf: dict, args: Args, iteration: int, iterations: int) -> tuple[float, float]:
+    """The frozen teacher's action distribution at the batch states, into flat["teacher_mu"] and
+    flat["teacher_sigma"] (inference mode, in mini-batch-sized chunks; its std is a constant). Returns this
+    iteration's coefficients (lam, beta): lambda linear 0.1 -> 0.07 over `iterations` (--distill kl), or beta linear
+    1.0 -> 0.0 over 10,000 iterations (--distill action); the other is 0. Both are 0 without a teacher (teacher
+    stage), and flat is left as it is."""
+    if teacher is None:
+        return 0.0, 0.0
+    n, device = flat["obs"].shape[0], flat["obs"].device  # n = T * N
+    flat["teacher_mu"] = torch.empty(n, 29, device=device)
+    clip, frame = buf["clip"].flatten(), buf["frame"].flatten()
+    for chunk in torch.arange(n, device=device).chunk(args.num_minibatches):
+        with torch.inference_mode():
+            t_obs = teacher_obs(env, flat["obs"][chunk], flat["critic_obs"][chunk], clip[chunk], frame[chunk])
+            t_mu = teacher(t_obs)
+        flat["teacher_mu"][chunk] = t_mu
+    flat["teacher_sigma"] = teacher.log_std.exp().expand_as(flat["teacher_mu"])
+    if args.distill == "kl":
+        return kl_lambda(iteration, args.kl_coef_iterations or iterations, args.kl_coef_start, args.kl_coef_end), 0.0
+    return 0.0, kl_lambda(iteration, args.action_coef_iterations, args.action_coef_start, args.action_coef_end)
+
+
+def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size: int = 1,
+                ckpt: Optional[dict] = None, teacher_source=None, on_ready=None):
+    """One PPO run (yahmp_ppo.py's training loop) of stage "teacher" (TeacherActor on privileged inputs) or "student"
+    (the deployable Actor, PPO + lambda KL(student || frozen teacher)) into run_dir; on_ready: see open_stage. Returns
+    the checkpoint path it wrote (with --benchmark, where nothing is written, the teacher's weights in memory)."""
+    device = resolve_device(args.device)
+    # ---- the stage: configuration, inputs, checkpoint format, frozen teacher (checked before anything is built) ----
+    args, teacher, teacher_obs, fmt, meta, obs_dim = resolve_stage(args, stage, teacher_source, device)
+    is_main = rank == 0 and not args.benchmark
+    seed_everything(args.seed + rank)
+
+    # ---- environment, agent, optimizer ----
+    env, writer = open_stage(args, stage, run_dir, world_size, is_main, obs_dim, on_ready)
+    actor, critic, optimizer, lr, start_iter, env_steps = make_agent(args, env, device, world_size, rank, ckpt, stage)
+    hf_stages = parse_hand_force_stages(args.hand_force_stages) if args.hand_force_stages else None
 
     def save(iteration: int):
         if not is_main:
@@ -2372,8 +2422,7 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
            "dones": torch.zeros(T, N, dtype=torch.bool, device=device)}
     # TEACHER-STUDENT: clip and frame of every rollout state (the teacher's future commands)
     if teacher is not None:
-        buf["clip"] = torch.zeros(T, N, dtype=torch.long, device=device)
-        buf["frame"] = torch.zeros(T, N, dtype=torch.long, device=device)
+        buf.update({k: torch.zeros(T, N, dtype=torch.long, device=device) for k in ("clip", "frame")})
     # end TEACHER-STUDENT
     _, obs, critic_obs = env.observations()
     # --iterations is the total of the run (a resumed run goes on up to it)
@@ -2398,17 +2447,15 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
         with torch.no_grad():
             for step in range(T):
                 with timer("policy"):  # (log-probs, means and values of the batch: behaviour_statistics)
-                    # TEACHER-STUDENT: the teacher acts on its privileged input; the student records the
-                    # states' (clip, frame) for the teacher's future commands
-                    policy_obs = teacher_obs(obs, critic_obs) if stage == "teacher" else obs
+                    # TEACHER-STUDENT: the teacher acts on (and the batch keeps) its privileged input; the student
+                    # records the states' (clip, frame) for the teacher's future commands
+                    obs = teacher_obs(env, obs, critic_obs) if stage == "teacher" else obs
                     if teacher is not None:
                         buf["clip"][step], buf["frame"][step] = env.clip, env.frame
-                    mu = actor(policy_obs)
                     # end TEACHER-STUDENT
+                    mu = actor(obs)
                     action = mu + actor.log_std.exp() * torch.randn_like(mu)
-                # TEACHER-STUDENT: the batch keeps the input the policy acted on
-                buf["obs"][step], buf["critic_obs"][step], buf["actions"][step] = policy_obs, critic_obs, action
-                # end TEACHER-STUDENT
+                buf["obs"][step], buf["critic_obs"][step], buf["actions"][step] = obs, critic_obs, action
                 obs, critic_obs, reward, terminated, truncated, terminal_critic = env.step(action)
                 with timer("policy"):  # bootstrap time-outs with the value of the state at the time-out
                     reward = reward + args.gamma * critic(terminal_critic) * truncated.float()
@@ -2428,24 +2475,8 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int = 0, world_size
             with torch.no_grad():
                 flat = behaviour_statistics(actor, critic, buf, critic_obs, args, world_size)
                 # TEACHER-STUDENT: the teacher's targets at the batch states and this iteration's coefficient
-                lam = beta = 0.0
-                if teacher is not None:  # the frozen teacher's distribution at the batch states (inference mode, in
-                    # mini-batch-sized chunks; its std is a constant); lambda linear 0.1 -> 0.07 over the iterations
-                    # (--distill kl), or beta linear 1.0 -> 0.0 over 10,000 iterations (--distill action)
-                    flat["teacher_mu"] = torch.empty(T * N, 29, device=device)
-                    clip, frame = buf["clip"].flatten(), buf["frame"].flatten()
-                    for chunk in torch.arange(T * N, device=device).chunk(args.num_minibatches):
-                        with torch.inference_mode():
-                            t_obs = teacher_obs(flat["obs"][chunk], flat["critic_obs"][chunk], clip[chunk], frame[chunk])
-                            t_mu = teacher(t_obs)
-                        flat["teacher_mu"][chunk] = t_mu
-                    flat["teacher_sigma"] = teacher.log_std.exp().expand_as(flat["teacher_mu"])
-                    if args.distill == "kl":
-                        lam = kl_lambda(iteration, args.kl_coef_iterations or start_iter + iterations, args.kl_coef_start,
-                                        args.kl_coef_end)
-                    else:
-                        beta = kl_lambda(iteration, args.action_coef_iterations, args.action_coef_start,
-                                         args.action_coef_end)
+                lam, beta = teacher_targets(teacher, teacher_obs, env, flat, buf, args, iteration,
+                                            start_iter + iterations)
             stats, lr = ppo_update(actor, critic, optimizer, flat, args, lr, world_size, kl_coef=lam, action_coef=beta)
             # end TEACHER-STUDENT
         t_learn = time.time() - t_learn
@@ -2576,6 +2607,10 @@ def main(args: Args):
             if d.exists() and any(d.iterdir()) and not args.overwrite:
                 raise SystemExit(f"error: {d} exists; pass --overwrite to write into it")
         check_writable(run_dir, "run directory")
+    if args.num_envs % world_size:
+        raise SystemExit(f"error: --num-envs {args.num_envs} does not split over {world_size} ranks")
+    if (args.num_envs // world_size * args.num_steps) % args.num_minibatches:
+        raise SystemExit("error: each rank's num_envs x num_steps must be divisible by --num-minibatches")
 
     def open_run_dir():  # by the first stage, once its motions have loaded
         run_dir.mkdir(parents=True, exist_ok=True)

@@ -455,11 +455,13 @@ def _body(fn) -> list[str]:
 
 
 def test_training_loop_and_ppo_update_are_yahmp_ppo_outside_marked_blocks():
-    """The teacher-student trainer's storage, rollout, learning and logging loop (train_stage) and its ppo_update
-    are yahmp_ppo.py's main loop and ppo_update, except inside `# TEACHER-STUDENT` ... `# end TEACHER-STUDENT`."""
+    """The teacher-student trainer's storage, rollout, learning and logging loop (train_stage), its make_agent and
+    its ppo_update are yahmp_ppo.py's main loop, make_agent and ppo_update, except inside `# TEACHER-STUDENT` ...
+    `# end TEACHER-STUDENT`."""
     p_src, t_src = inspect.getsource(P.main), inspect.getsource(TS.train_stage)
     start, end = "    # ---- storage (all on the device) ----", "        bench.report(device, world_size)"
     assert_differs_only_in_marked_blocks(_region(p_src, start, end), _region(t_src, start, end), "training loop")
+    assert_differs_only_in_marked_blocks(_body(P.make_agent), _body(TS.make_agent), "make_agent")
     assert_differs_only_in_marked_blocks(_body(P.ppo_update), _body(TS.ppo_update), "ppo_update")
     for name in ["Timer", "Benchmark", "behaviour_statistics", "ppo_loss", "compute_gae"]:
         assert inspect.getsource(getattr(P, name)) == inspect.getsource(getattr(TS, name)), name
