@@ -1260,16 +1260,10 @@ _KERNELS: dict = {}
 wp = None  # warp, imported by warp_kernels() (--sim warp only)
 
 
-def warp_kernels():
-    """The per-world bookkeeping of rollout_warp as Warp kernels (float64 metrics, the formulas of step_errors and
-    clip_metrics), so that on GPU it is captured in the same CUDA graphs as the physics. Built once, on first use
-    (Warp is imported only for --sim warp)."""
-    import types
-    if _KERNELS:
-        return types.SimpleNamespace(**_KERNELS)
-    global wp  # the kernels' annotations are strings (postponed), resolved in this module's globals
-    import warp as wp
-
+def warp_funcs():
+    """The Warp functions of the metric kernels (called by warp_kernels once Warp is imported): quaternions
+    (w, x, y, z) as quat_mul, quat_conj, quat_rotate, quat_angle and yaw_quat, and d3 (a float32 vec3 as float64).
+    Returns (qmul, qconj, qrotate, qangle, qyaw, d3)."""
     @wp.func
     def qmul(a: wp.vec4d, b: wp.vec4d) -> wp.vec4d:  # (w, x, y, z), as quat_mul
         return wp.vec4d(a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3], a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
@@ -1298,6 +1292,20 @@ def warp_kernels():
     @wp.func
     def d3(v: wp.vec3) -> wp.vec3d:
         return wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
+
+    return qmul, qconj, qrotate, qangle, qyaw, d3
+
+
+def warp_kernels():
+    """The per-world bookkeeping of rollout_warp as Warp kernels (float64 metrics, the formulas of step_errors and
+    clip_metrics), so that on GPU it is captured in the same CUDA graphs as the physics. Built once, on first use
+    (Warp is imported only for --sim warp)."""
+    import types
+    if _KERNELS:
+        return types.SimpleNamespace(**_KERNELS)
+    global wp  # the kernels' annotations are strings (postponed), resolved in this module's globals
+    import warp as wp
+    qmul, qconj, qrotate, qangle, qyaw, d3 = warp_funcs()
 
     @wp.kernel
     def freeze_ended(done: wp.array(dtype=int), frozen_qpos: wp.array2d(dtype=float), frozen_qvel: wp.array2d(dtype=float),
