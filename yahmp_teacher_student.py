@@ -1938,7 +1938,7 @@ def ppo_loss(actor, critic, mb: dict, args: Args):
     Returns (loss, (policy loss, value loss, entropy), mu, sigma, ratio)."""
     mu = actor(mb["obs"])
     sigma = actor.log_std.exp().expand_as(mu)
-    dist = torch.distributions.Normal(mu, sigma)
+    dist = torch.distributions.Normal(mu, sigma, validate_args=False)  # no host sync per mini-batch
     logp = dist.log_prob(mb["actions"]).sum(-1)
     entropy = dist.entropy().sum(-1).mean()
     adv = mb["advantages"]
@@ -2251,7 +2251,8 @@ def behaviour_statistics(actor, critic, buf: dict, critic_obs, args: Args, world
         mu = actor(flat["obs"][chunk])
         sigma = actor.log_std.exp().expand_as(mu)
         flat["mu"][chunk], flat["sigma"][chunk] = mu, sigma
-        flat["logprobs"][chunk] = torch.distributions.Normal(mu, sigma).log_prob(flat["actions"][chunk]).sum(-1)
+        dist = torch.distributions.Normal(mu, sigma, validate_args=False)
+        flat["logprobs"][chunk] = dist.log_prob(flat["actions"][chunk]).sum(-1)
         flat["values"][chunk] = critic(flat["critic_obs"][chunk])
     last_value = critic(critic_obs)
     adv, ret = compute_gae(buf["rewards"], buf["values"], buf["dones"], last_value, args.gamma, args.gae_lambda)
