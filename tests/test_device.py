@@ -47,3 +47,32 @@ def test_share_cuda_stream_calls_torch_with_an_indexed_device(mod, monkeypatch):
     assert isinstance(calls["set_stream"], ExternalStream)
     with pytest.raises(ValueError):  # the mock is faithful: the old call fails on it
         set_device(torch.device("cuda"))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU (the step's CUDA graphs)")
+def test_step_graphs_replay_the_eager_step():
+    """On a GPU the step's torch parts run as CUDA graphs from the third step on; with nothing random that is kept
+    (no domain randomization, no episode ending in these 20 steps) their outputs equal the eager step's bit for bit,
+    and the sampler still counts the steps."""
+    def rollout(graphs: bool):
+        yahmp_ppo.seed_everything(3)
+        env = yahmp_ppo.TrackingEnv(yahmp_ppo.Args(num_envs=64, device="cuda", domain_rand=False))
+        if not graphs:
+            env._eager_steps = -10**9  # never captures
+        gen = torch.Generator(device=env.device).manual_seed(0)
+        out = []
+        for _ in range(20):
+            action = 0.1 * torch.randn(64, 29, device=env.device, generator=gen)
+            obs, critic, reward, terminated, truncated, _ = env.step(action)
+            out.append((obs, critic, reward, terminated | truncated))
+        return env, out
+
+    graphed, a = rollout(True)
+    eager, b = rollout(False)
+    assert graphed.step_graphs and not eager.step_graphs
+    assert graphed.sampler.steps_since_refresh == eager.sampler.steps_since_refresh == 20
+    for t, (x, y) in enumerate(zip(a, b)):
+        assert not y[3].any(), "an episode ended: pick a quieter setting for this test"
+        for u, v in zip(x, y):
+            assert torch.equal(u, v), t
+    assert a[5][0].data_ptr() != a[6][0].data_ptr()  # the caller's own tensors, not the graphs' static outputs
