@@ -95,6 +95,9 @@ class Args:
     """torch / Warp device: cuda (or cuda:N) or cpu"""
     sim: Literal["warp", "mujoco"] = "warp"
     """physics backend: MuJoCo Warp (GPU, or Warp's serial CPU device) or C MuJoCo on all CPU cores (--device cpu)"""
+    step_graphs: bool = False
+    """GPU: replay the env step's torch parts as CUDA graphs (README Performance). Experimental: not yet run on a
+    GPU; tests/test_device.py checks it against the eager step bit for bit where a GPU is present"""
     seed: int = 1
     """random seed (torch, numpy, python); each torchrun rank adds its rank"""
     run_dir: Optional[str] = None
@@ -1467,11 +1470,12 @@ class TrackingEnv:
         """Apply a (N, 29), advance 4 substeps, compute reward / terminations, reset done envs.
         Returns obs (N, obs_dim), critic_obs (N, critic_dim), reward (N,), terminated (N,), truncated (N,),
         terminal_critic_obs (N, critic_dim) (the critic input of the state before reset, for time-out bootstraps).
-        On a GPU the torch parts between the physics graphs are CUDA graphs from the third step on (captured from
-        the same methods: _before_physics, _after_physics, _observe); the returned tensors are the caller's own."""
+        With --step-graphs on a GPU the torch parts between the physics graphs are CUDA graphs from the third step on
+        (captured from the same methods: _before_physics, _after_physics, _observe); the returned tensors are the
+        caller's own."""
         if self.timing is not None:
             self._t_last = time.perf_counter()
-        if self.cuda and self.step_graphs is None and self._eager_steps >= 2:
+        if self.cuda and self.args.step_graphs and self.step_graphs is None and self._eager_steps >= 2:
             try:
                 self.step_graphs = self._capture_step_graphs()
             except RuntimeError as e:  # e.g. an op a fork added that cannot be captured: the eager step still works
@@ -2340,6 +2344,8 @@ def validate(args: Args):
         raise SystemExit("error: --teacher-future must be >= 0 and --teacher-future-spacing >= 1")
     if args.future < 0:
         raise SystemExit("error: --future must be >= 0 (0 = no future commands)")
+    if args.step_graphs and not args.device.startswith("cuda"):
+        raise SystemExit("error: --step-graphs captures CUDA graphs: it needs --device cuda")
     if args.hand_force_stages is not None:
         if not args.hand_force:
             raise SystemExit("error: --hand-force-stages needs --hand-force")

@@ -51,14 +51,12 @@ def test_share_cuda_stream_calls_torch_with_an_indexed_device(mod, monkeypatch):
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU (the step's CUDA graphs)")
 def test_step_graphs_replay_the_eager_step():
-    """On a GPU the step's torch parts run as CUDA graphs from the third step on; with nothing random that is kept
-    (no domain randomization, no episode ending in these 20 steps) their outputs equal the eager step's bit for bit,
-    and the sampler still counts the steps."""
+    """With --step-graphs on a GPU the step's torch parts run as CUDA graphs from the third step on; with nothing
+    random that is kept (no domain randomization, no episode ending in these 20 steps) their outputs equal the eager
+    step's bit for bit, and the sampler still counts the steps."""
     def rollout(graphs: bool):
         yahmp_ppo.seed_everything(3)
-        env = yahmp_ppo.TrackingEnv(yahmp_ppo.Args(num_envs=64, device="cuda", domain_rand=False))
-        if not graphs:
-            env._eager_steps = -10**9  # never captures
+        env = yahmp_ppo.TrackingEnv(yahmp_ppo.Args(num_envs=64, device="cuda", domain_rand=False, step_graphs=graphs))
         gen = torch.Generator(device=env.device).manual_seed(0)
         out = []
         for _ in range(20):
@@ -76,3 +74,9 @@ def test_step_graphs_replay_the_eager_step():
         for u, v in zip(x, y):
             assert torch.equal(u, v), t
     assert a[5][0].data_ptr() != a[6][0].data_ptr()  # the caller's own tensors, not the graphs' static outputs
+
+
+@pytest.mark.parametrize("mod", SCRIPTS, ids=lambda m: m.__name__)
+def test_step_graphs_need_a_gpu(mod):
+    with pytest.raises(SystemExit, match="--step-graphs captures CUDA graphs"):
+        mod.validate(mod.Args(step_graphs=True, device="cpu"))
