@@ -145,6 +145,7 @@ def test_readme_commands_run(tmp_path):
     """Runs (or parses) every README command in dependency order: motions, training, evaluation, deployment."""
     work = tmp_path
     (work / "assets").symlink_to(ROOT / "assets")  # the scripts' default --motions assets/motions
+    (work / "docs").symlink_to(ROOT / "docs")  # clip lists the README names
     _sources(work)
     onnx = SHARED / "policies" / "g1_yahmp.onnx"
     cats = SHARED / "motions" / "README.md"
