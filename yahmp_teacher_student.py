@@ -1057,8 +1057,8 @@ class TrackingEnv:
         self.hf_dir = torch.zeros(N, 3, **f32)
         self.hf_offset = torch.zeros(N, 3, **f32)
         self.hf_frac = torch.zeros(N, **f32)
-        self.hf_frac_lo, self.hf_frac_span = 0.05, 0.2  # fraction U(0.05, 0.25); --hand-force-stages changes it
-        self._hf_frac_range = torch.tensor([0.05, 0.2], **f32)  # (lo, span) on the device (the step graphs read it)
+        self._hf_frac_range = torch.zeros(2, **f32)  # (lo, span) on the device (the step graphs read it)
+        self.set_hand_force_range(0.05, 0.25)  # fraction U(0.05, 0.25); --hand-force-stages changes it
         self.hf_force = torch.zeros(N, 3, **f32)  # the force applied this step (world)
         self.hand_ids = torch.tensor([body_names.index(f"{s}_wrist_yaw_link") for s in ("left", "right")], device=dev)
         palm = [mjm.site_pos[mujoco.mj_name2id(mjm, mujoco.mjtObj.mjOBJ_SITE, s)] for s in ("left_palm", "right_palm")]
@@ -1073,8 +1073,9 @@ class TrackingEnv:
         self._stats_sum = None  # (len(stats),) the same sums stacked in the dict's key order (one add per step)
         self.max_contacts = torch.zeros((), dtype=torch.float64, device=dev)  # max over steps of contacts/world
         self.ep_terms = torch.zeros(N, len(REWARDS), **f32)  # weighted reward terms of the running episodes
-        # per clip: ended episodes, their steps, env steps, e_bodies^p sum (clip/<name>/* scalars of small libraries)
-        self.clip_sums = torch.zeros(self.lib.num_clips, 4, dtype=torch.float64, device=dev)
+        # per clip: ended episodes, their steps, env steps, e_bodies^p sum (clip/<name>/* scalars); small libraries only
+        self.clip_sums = (torch.zeros(self.lib.num_clips, 4, dtype=torch.float64, device=dev)
+                          if self.lib.num_clips <= PER_CLIP_SCALARS else None)
         self.timing = None  # dict name -> seconds, only in --benchmark mode
         self._num_envs_t = torch.tensor(float(N), device=dev)
         # reset and push ranges (DR table, tab:appendix_dr) as device constants: no host-to-device copy inside the step
@@ -1430,7 +1431,8 @@ class TrackingEnv:
         return (margin / (jt + 1e-6)).min(-1).values
 
     def set_hand_force_range(self, lo: float, hi: float):
-        """Feasible-force fraction U(lo, hi) of the hand-force events that start from now on (--hand-force-stages)."""
+        """Feasible-force fraction U(lo, hi) of the hand-force events that start from now on (--hand-force-stages):
+        hf_frac_lo / hf_frac_span for logging, the same two values on the device for the step."""
         self.hf_frac_lo, self.hf_frac_span = lo, hi - lo
         self._hf_frac_range.copy_(torch.tensor([lo, hi - lo]))
 
@@ -1568,9 +1570,10 @@ class TrackingEnv:
             self._stats_sum = torch.zeros(len(step_stats), dtype=torch.float64, device=self.device)
             self.stats = dict(zip(step_stats, self._stats_sum.unbind()))
         self._stats_sum += torch.stack(list(step_stats.values())).double()
-        per_clip = torch.stack([donef, donef * self.episode_step, (~bad).float(),
-                                torch.where(bad, 0.0, errs["e_bodies_p"])], -1)
-        self.clip_sums.index_add_(0, self.clip, per_clip.double())
+        if self.clip_sums is not None:
+            per_clip = torch.stack([donef, donef * self.episode_step, (~bad).float(),
+                                    torch.where(bad, 0.0, errs["e_bodies_p"])], -1)
+            self.clip_sums.index_add_(0, self.clip, per_clip.double())
         self.max_contacts.copy_(torch.maximum(self.max_contacts, self.nacon[0].double() / self.N))
         self._tick("obs_reward_reset")
 
@@ -1618,12 +1621,13 @@ class TrackingEnv:
         sampling_prob} (the adaptive sampler at work; NaN where no episode of the clip ended)."""
         if not self.stats:
             return {}
-        values = torch.cat([self._stats_sum, self.max_contacts[None], self.clip_sums.flatten(),
-                            self.sampler.clip_prob.double()]).tolist()
+        per_clip = [] if self.clip_sums is None else [self.clip_sums.flatten(), self.sampler.clip_prob.double()]
+        values = torch.cat([self._stats_sum, self.max_contacts[None], *per_clip]).tolist()
         s = dict(zip([*self.stats, "max_contacts"], values))
         self._stats_sum.zero_()
         self.max_contacts.zero_()
-        self.clip_sums.zero_()
+        if self.clip_sums is not None:
+            self.clip_sums.zero_()
         n_ep, steps = max(s["episodes"], 1.0), max(s["steps"], 1.0)
         out = {"episode/length_s": s["episode_len"] / n_ep * CONTROL_DT, "episode/count": s["episodes"],
                "env/nan_resets": s["nan_resets"], "env/overflow_resets": s["overflow_resets"],
@@ -1635,7 +1639,7 @@ class TrackingEnv:
             elif k.startswith("tracking/"):
                 out[k] = v / steps
         C = self.lib.num_clips
-        if C <= PER_CLIP_SCALARS:
+        if self.clip_sums is not None and C <= PER_CLIP_SCALARS:
             per_clip = np.array(values[len(s):len(s) + 4 * C]).reshape(C, 4)
             for name, (n_ep, ep_steps, clip_steps, e_sum), p in zip(self.lib.names, per_clip, values[len(s) + 4 * C:]):
                 out[f"clip/{name}/episode_length_s"] = ep_steps / n_ep * CONTROL_DT if n_ep else float("nan")
