@@ -137,23 +137,32 @@ class _Output:
         raise AssertionError(f"'{text}' not seen in {timeout} s; output so far:\n{self.text()[-3000:]}")
 
 
+def _robot_node(ros_python: Path, clip: Path, env: dict, *extra: str) -> subprocess.Popen:
+    """The simulated G1 (`--sim-robot-node`) on its own process, output piped."""
+    return subprocess.Popen([str(ros_python), str(ROOT / "yahmp_deploy.py"), "--sim-robot-node", "--motion", str(clip),
+                             "--sim-band-release-s", "-1", *extra], cwd=ROOT, env=env, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _deploy_node(ros_python: Path, ckpt: Path, clip: Path, log: Path, env: dict, *extra: str) -> subprocess.Popen:
+    """The deploy node with the tests' fast safety settings (0.5 s damping, 2 s approach, any tilt), output piped."""
+    return subprocess.Popen([str(ros_python), str(ROOT / "yahmp_deploy.py"), "--ckpt", str(ckpt), "--motion", str(clip),
+                             *extra, "--pre-damping-s", "0.5", "--approach-s", "2.0", "--max-tilt-deg", "180",
+                             "--limit-margin", "10", "--wait-timeout-s", "60", "--log", str(log)], cwd=ROOT, env=env,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
 def test_two_process_lowcmd_lowstate(ros_python, tmp_path, load):
     clip = synthetic_clip(tmp_path / "clip.npz", n=500)  # 10 s, standing-like motion around q_nom
     ckpt = make_checkpoint(tmp_path / "random.pt")
     env = _ros_env(40 + os.getpid() % 150)
     sim_log, dep_log = tmp_path / "sim.npz", tmp_path / "deploy.npz"
-    robot = subprocess.Popen([str(ros_python), str(ROOT / "yahmp_deploy.py"), "--sim-robot-node", "--motion",
-                              str(clip), "--sim-log", str(sim_log), "--sim-band-release-s", "-1"],
-                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    robot = _robot_node(ros_python, clip, env, "--sim-log", str(sim_log))
     deploy = None
     out_r = _Output(robot)
     try:
         out_r.wait("[sim-robot] publishing", 60)
-        deploy = subprocess.Popen([str(ros_python), str(ROOT / "yahmp_deploy.py"), "--ckpt", str(ckpt), "--motion",
-                                   str(clip), "--autostart", "--pre-damping-s", "0.5", "--approach-s", "2.0",
-                                   "--max-tilt-deg", "180", "--limit-margin", "10", "--wait-timeout-s", "60",
-                                   "--log", str(dep_log)],
-                                  cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        deploy = _deploy_node(ros_python, ckpt, clip, dep_log, env, "--autostart")
         out_d = _Output(deploy)
         out_d.wait("-> policy", 90)
         time.sleep(3.0)
@@ -222,19 +231,12 @@ def test_remote_start_and_estop(ros_python, tmp_path, load):
     ckpt = make_checkpoint(tmp_path / "random.pt")
     env = _ros_env(40 + (os.getpid() + 75) % 150)
     sim_log, dep_log = tmp_path / "sim.npz", tmp_path / "deploy.npz"
-    robot = subprocess.Popen([str(ros_python), str(ROOT / "yahmp_deploy.py"), "--sim-robot-node", "--motion",
-                              str(clip), "--sim-log", str(sim_log), "--sim-band-release-s", "-1", "--sim-remote",
-                              "A@4", "select@7"], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                             stderr=subprocess.STDOUT, text=True)
+    robot = _robot_node(ros_python, clip, env, "--sim-log", str(sim_log), "--sim-remote", "A@4", "select@7")
     deploy = None
     out_r = _Output(robot)
     try:
         out_r.wait("[sim-robot] publishing", 60)
-        deploy = subprocess.Popen([str(ros_python), str(ROOT / "yahmp_deploy.py"), "--ckpt", str(ckpt), "--motion",
-                                   str(clip), "--pre-damping-s", "0.5", "--approach-s", "2.0", "--max-tilt-deg",
-                                   "180", "--limit-margin", "10", "--wait-timeout-s", "60", "--log", str(dep_log)],
-                                  cwd=ROOT, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                  stderr=subprocess.STDOUT, text=True)
+        deploy = _deploy_node(ros_python, ckpt, clip, dep_log, env)
         out_d = _Output(deploy)
         rc = deploy.wait(timeout=90)
         time.sleep(0.3)
@@ -266,18 +268,12 @@ def test_bad_lowstate_crc_goes_to_damping(ros_python, tmp_path):
     ckpt = make_checkpoint(tmp_path / "random.pt")
     env = _ros_env(40 + (os.getpid() + 37) % 150)
     dep_log = tmp_path / "deploy.npz"
-    robot = subprocess.Popen([str(ros_python), str(ROOT / "yahmp_deploy.py"), "--sim-robot-node", "--motion",
-                              str(clip), "--sim-band-release-s", "-1", "--sim-bad-crc", "4-4.1"], cwd=ROOT, env=env,
-                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    robot = _robot_node(ros_python, clip, env, "--sim-bad-crc", "4-4.1")
     deploy = None
     out_r = _Output(robot)
     try:
         out_r.wait("[sim-robot] publishing", 60)
-        deploy = subprocess.Popen([str(ros_python), str(ROOT / "yahmp_deploy.py"), "--ckpt", str(ckpt), "--motion",
-                                   str(clip), "--autostart", "--pre-damping-s", "0.5", "--approach-s", "2.0",
-                                   "--max-tilt-deg", "180", "--limit-margin", "10", "--wait-timeout-s", "60",
-                                   "--log", str(dep_log)],
-                                  cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        deploy = _deploy_node(ros_python, ckpt, clip, dep_log, env, "--autostart")
         out_d = _Output(deploy)
         rc = deploy.wait(timeout=90)
         robot.send_signal(signal.SIGTERM)
