@@ -1134,12 +1134,17 @@ class RosRobot:
             self.pub.publish(msg)
 
     def close(self):
+        """Stop the executor and wait for its thread to leave spin() before the node goes: a node destroyed under a
+        spinning executor, or a daemon thread still inside rclpy at interpreter exit, can hang the process."""
         try:
-            self.executor.shutdown(timeout_sec=0.5)
+            self.executor.shutdown(timeout_sec=1.0)
+            self.thread.join(2.0)
+            if self.thread.is_alive():
+                print("[deploy] warning: the ROS executor thread did not stop within 2 s", flush=True)
             self.node.destroy_node()
             self.rclpy.try_shutdown()
-        except Exception:
-            pass
+        except Exception as e:
+            print(f"[deploy] warning: ROS shutdown: {e}", flush=True)
 
 
 def run_sim_robot_node(args: Args, anchor: Optional[dict]):
@@ -1174,7 +1179,8 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
                              QoSProfile(depth=1, reliability=Rel.BEST_EFFORT, history=Hist.KEEP_LAST))
     ex = rclpy.executors.SingleThreadedExecutor()
     ex.add_node(node)
-    threading.Thread(target=ex.spin, daemon=True).start()
+    spin_thread = threading.Thread(target=ex.spin, daemon=True)
+    spin_thread.start()
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -1235,7 +1241,8 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
             save_npz(args.sim_log, {k: np.asarray(v) for k, v in rec.items()})
     n = len(rec["t"])
     print(f"[sim-robot] received {n} LowCmd, {n - int(np.sum(rec['crc_ok']))} with a bad CRC", flush=True)
-    ex.shutdown(timeout_sec=0.5)
+    ex.shutdown(timeout_sec=1.0)
+    spin_thread.join(2.0)  # out of spin() before the node goes (see RosRobot.close)
     node.destroy_node()
     rclpy.try_shutdown()
 

@@ -20,6 +20,7 @@ import sys
 import sysconfig
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import pytest
@@ -137,6 +138,15 @@ class _Output:
         raise AssertionError(f"'{text}' not seen in {timeout} s; output so far:\n{self.text()[-3000:]}")
 
 
+def _exit_code(proc: subprocess.Popen, timeout: float) -> Optional[int]:
+    """The process's exit code, or None when it is still running after timeout s (the caller's assert then shows
+    both nodes' output instead of a bare TimeoutExpired)."""
+    try:
+        return proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return None
+
+
 def _robot_node(ros_python: Path, clip: Path, env: dict, *extra: str) -> subprocess.Popen:
     """The simulated G1 (`--sim-robot-node`) on its own process, output piped."""
     return subprocess.Popen([str(ros_python), str(ROOT / "yahmp_deploy.py"), "--sim-robot-node", "--motion", str(clip),
@@ -168,8 +178,8 @@ def test_two_process_lowcmd_lowstate(ros_python, tmp_path, load):
         time.sleep(3.0)
         assert deploy.poll() is None, out_d.text()
         robot.send_signal(signal.SIGTERM)  # the robot goes away: the deploy node must fall into damping
-        robot.wait(timeout=20)
-        rc = deploy.wait(timeout=30)
+        _exit_code(robot, 20)
+        rc = _exit_code(deploy, 30)
     finally:
         for p in (robot, deploy):
             if p is not None and p.poll() is None:
@@ -238,10 +248,10 @@ def test_remote_start_and_estop(ros_python, tmp_path, load):
         out_r.wait("[sim-robot] publishing", 60)
         deploy = _deploy_node(ros_python, ckpt, clip, dep_log, env)
         out_d = _Output(deploy)
-        rc = deploy.wait(timeout=90)
+        rc = _exit_code(deploy, 90)
         time.sleep(0.3)
         robot.send_signal(signal.SIGTERM)
-        robot.wait(timeout=20)
+        _exit_code(robot, 20)
     finally:
         for p in (robot, deploy):
             if p is not None and p.poll() is None:
@@ -275,9 +285,9 @@ def test_bad_lowstate_crc_goes_to_damping(ros_python, tmp_path):
         out_r.wait("[sim-robot] publishing", 60)
         deploy = _deploy_node(ros_python, ckpt, clip, dep_log, env, "--autostart")
         out_d = _Output(deploy)
-        rc = deploy.wait(timeout=90)
+        rc = _exit_code(deploy, 90)
         robot.send_signal(signal.SIGTERM)
-        robot.wait(timeout=20)
+        _exit_code(robot, 20)
     finally:
         for p in (robot, deploy):
             if p is not None and p.poll() is None:

@@ -623,58 +623,68 @@ def test_torchrun_two_ranks_gloo_identical_parameters(clip_dir, tmp_path):
     assert ck["env_steps"] == 2 * 4 * 4  # 2 iterations x 4 steps x 4 envs in total (2 per rank)
 
 
+SMOKE_ITERATIONS = 600
+
+
+def time_to_fall(policy, clips: Path, steps: int = 500, num_envs: int = 32) -> tuple[float, float]:
+    """Mean time to fall of a policy in the nominal training env (randomization, pushes, noise, reset
+    perturbations): simulated env-seconds per fall over num_envs x steps control steps (ends at the clip's end are
+    resets, not falls), and the mean e_bodies^p. Not the mean length of the episodes that ended in the window: that
+    is censored (a policy that stands for the whole window ends few episodes, all early ones) and cannot exceed
+    about half the window. Same seed for every policy."""
+    torch.manual_seed(5)
+    env = Y.TrackingEnv(Y.Args(num_envs=num_envs, device="cpu", sim="mujoco", motions=str(clips)))
+    obs = env.observations()[1]
+    with torch.no_grad():
+        for _ in range(steps):
+            obs = env.step(policy(obs))[0]
+    s = env.read_stats()
+    falls = s["episode/count"] * (1.0 - s["termination/timeout_clip_end"] - s["termination/timeout_max_len"])
+    return num_envs * steps * Y.CONTROL_DT / max(falls, 1.0), s["tracking/e_bodies_p"]
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not __import__("os").environ.get("YAHMP_SLOW"),
-                    reason="slow (~35 min on 2 shared CPU cores; CI runs it): YAHMP_SLOW=1")
+                    reason="slow (~20 min on 2 CPU cores; CI runs it): YAHMP_SLOW=1")
 def test_learning_smoke_standing_clip(tmp_path):
-    """The whole learning loop works and learns: 400 PPO iterations (64 envs, C MuJoCo backend `--sim mujoco` on
-    both cores, 614k samples) on one quiet standing clip, with the nominal env (mechanics gains, residual actions,
-    reset perturbations, pushes, noise), give a policy whose mean action keeps episodes much longer than zero actions
-    do and tracks the bodies better.
+    """The whole learning loop works and learns: PPO on the C MuJoCo backend (`--sim mujoco`, 128 envs, both cores)
+    on one 10 s standing clip, with the nominal env (mechanics gains, residual actions, reset perturbations, pushes,
+    noise), gives a policy whose mean action falls at least 3x less often than zero actions and tracks the bodies
+    better.
 
-    Why this is hard at CPU scale, measured on this stand clip: zero actions sag under the soft mechanics-based gains
-    (knees buckle, arms drop: the wrist-height termination ends ~75 % of episodes) and end after 0.75 s; the policy
-    must learn gravity-compensating residuals (the knee residuals turn negative, i.e. toward extension). With the
-    paper's initial std 1.0 the action-rate penalty (-0.1 x 0.02 x E|a_t - a_t-1|^2 = -0.12 per step) outweighs the
-    tracking reward (at most +0.13 per step), so the first hundred iterations learn to fall sooner and recover only
-    once the std has shrunk: too long for a test; we use std 0.5. Measured (this test, seed 2; CPU runs are
-    deterministic): zero actions 0.754 s, e_bodies^p 0.113 m (the same 0.754 s as on Warp's CPU device); trained mean
-    action after 300 iterations 0.908 s, 0.090 m; after 400: 0.974 s (1.29x), 0.093 m (-18 %). (The Warp version of
-    this test, 160 iterations over 2 ranks, reached 0.957 s and asserted > 0.80 s.) Wall time: 35 min for the
-    training on the 2-core machine shared with other jobs (load average 7-14); the PPO update dominates (see the
-    README's "Learning without a GPU")."""
+    Why this is hard at CPU scale: zero actions sag under the soft mechanics-based gains (knees buckle, the wrists
+    drop: the wrist-height termination ends ~75 % of episodes) and fall every ~0.9 s; the policy must learn
+    gravity-compensating residuals. With the paper's initial std 1.0 the action-rate penalty outweighs the tracking
+    reward for the first hundred iterations, so we use std 0.5. PPO is KL-bound at this batch size (the adaptive
+    learning rate sits at its KL limit), so the per-iteration progress is set by --desired-kl, not by the epochs:
+    the test uses --desired-kl 0.02 with 2 epochs of 2 minibatches (per iteration it learns as the nominal 5 x 4
+    with 0.01 does; measured) at 1.4x the env steps/s; 0.05 learned no faster. Measured (this test, seed 2, 2-core
+    machine, 1,600 env steps/s): zero actions fall every 0.88 s (e_bodies^p 0.119 m); the trained mean action at
+    iteration 300: 1.68 s, 450: 2.03 s, 550: 2.96 s, 600: 3.90 s (4.4x, e_bodies^p 0.072 m). 600 iterations (1.84 M
+    env steps) take about 20 min."""
     import os
     import subprocess
     import sys
     clips = tmp_path / "clips"
     clips.mkdir()
-    write_clip(clips / "stand.npz", standing_qpos(250))
+    write_clip(clips / "stand.npz", standing_qpos(500))
     run = tmp_path / "run"
     cmd = [sys.executable, str(Y.ROOT / "yahmp_ppo.py"), "--sim", "mujoco", "--motions", str(clips), "--num-envs",
-           "64", "--iterations", "400", "--init-std", "0.5", "--seed", "2", "--device", "cpu", "--save-every", "1000",
-           "--log-every", "20", "--run-dir", str(run)]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=2700, env=dict(os.environ, OMP_NUM_THREADS="1"))
+           "128", "--iterations", str(SMOKE_ITERATIONS), "--init-std", "0.5", "--desired-kl", "0.02",
+           "--update-epochs", "2", "--num-minibatches", "2", "--seed", "2", "--device", "cpu", "--save-every",
+           "10000", "--log-every", "50", "--run-dir", str(run)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     ck = Y.read_checkpoint(str(run / "checkpoint.pt"))
-    assert ck["iteration"] == 400
+    assert ck["iteration"] == SMOKE_ITERATIONS
     actor = Y.Actor(ck["meta"]["block_dim"], ck["meta"]["history"])
     actor.load_state_dict(ck["actor"])
-
-    def episodes(policy) -> dict:  # 32 envs x 250 steps, same seed for both policies
-        torch.manual_seed(5)
-        env = Y.TrackingEnv(Y.Args(num_envs=32, device="cpu", sim="mujoco", motions=str(clips)))
-        obs = env.observations()[1]
-        with torch.no_grad():
-            for _ in range(250):
-                obs = env.step(policy(obs))[0]
-        return env.read_stats()
-
-    zero, trained = episodes(lambda obs: torch.zeros(obs.shape[0], 29)), episodes(actor)
-    print(f"episode length: zero actions {zero['episode/length_s']:.3f} s, trained mean action "
-          f"{trained['episode/length_s']:.3f} s; e_bodies^p {zero['tracking/e_bodies_p']:.4f} -> "
-          f"{trained['tracking/e_bodies_p']:.4f} m")
-    assert trained["episode/length_s"] >= 1.2 * zero["episode/length_s"], (zero, trained, res.stdout[-2000:])
-    assert trained["tracking/e_bodies_p"] <= 0.9 * zero["tracking/e_bodies_p"], (zero, trained)
+    zero_fall, zero_err = time_to_fall(lambda obs: torch.zeros(obs.shape[0], 29), clips)
+    fall, err = time_to_fall(actor, clips)
+    print(f"mean time to fall: zero actions {zero_fall:.2f} s, trained mean action {fall:.2f} s "
+          f"({fall / zero_fall:.1f}x); e_bodies^p {zero_err:.4f} -> {err:.4f} m")
+    assert fall >= 3.0 * zero_fall, (zero_fall, fall, res.stdout[-2000:])
+    assert err <= 0.8 * zero_err, (zero_err, err)
 
 
 def test_benchmark_runs_on_cpu(clip_dir, capsys):
