@@ -645,7 +645,7 @@ def time_to_fall(policy, clips: Path, steps: int = 500, num_envs: int = 32) -> t
 
 @pytest.mark.slow
 @pytest.mark.skipif(not __import__("os").environ.get("YAHMP_SLOW"),
-                    reason="slow (~20 min on 2 CPU cores; CI runs it): YAHMP_SLOW=1")
+                    reason="slow (~17 min on 2 CPU cores; CI runs it): YAHMP_SLOW=1")
 def test_learning_smoke_standing_clip(tmp_path):
     """The whole learning loop works and learns: PPO on the C MuJoCo backend (`--sim mujoco`, 128 envs, both cores)
     on one 10 s standing clip, with the nominal env (mechanics gains, residual actions, reset perturbations, pushes,
@@ -661,7 +661,7 @@ def test_learning_smoke_standing_clip(tmp_path):
     with 0.01 does; measured) at 1.4x the env steps/s; 0.05 learned no faster. Measured (this test, seed 2, 2-core
     machine, 1,600 env steps/s): zero actions fall every 0.88 s (e_bodies^p 0.119 m); the trained mean action at
     iteration 300: 1.68 s, 450: 2.03 s, 550: 2.96 s, 600: 3.90 s (4.4x, e_bodies^p 0.072 m). 600 iterations (1.84 M
-    env steps) take about 20 min."""
+    env steps) took 17 min in `.ci/run` on the idle machine (the same 3.90 s there: CPU runs are deterministic)."""
     import os
     import subprocess
     import sys
