@@ -20,6 +20,7 @@ checks it against yahmp_ppo.py. rclpy and unitree_hg are imported only for the R
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import os
@@ -1194,6 +1195,7 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
         presses.append((float(at), keys))
     lowstate_crc(np.zeros((), LOW_STATE_DTYPE))  # the bit table now, not between the first two messages
     print(f"[sim-robot] priority: {realtime_priority(args.rt_priority, 'sim-robot')}", flush=True)  # this loop only
+    gc_pauses = GcPauses().start()  # a collection over the start-up objects would stall /lowstate (GcPauses)
     t0 = next_t = time.monotonic()
     msg = LowState()
     while not stop.is_set():
@@ -1241,6 +1243,7 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
             save_npz(args.sim_log, {k: np.asarray(v) for k, v in rec.items()})
     n = len(rec["t"])
     print(f"[sim-robot] received {n} LowCmd, {n - int(np.sum(rec['crc_ok']))} with a bad CRC", flush=True)
+    gc_pauses.stop()
     ex.shutdown(timeout_sec=1.0)
     spin_thread.join(2.0)  # out of spin() before the node goes (see RosRobot.close)
     node.destroy_node()
@@ -1396,6 +1399,31 @@ def save_npz(path: str, arrays: dict):
             tmp.unlink()
 
 
+class GcPauses:
+    """Python's cyclic garbage collector in a control loop. The objects made at start-up (torch, mujoco, rclpy:
+    about 190k) are frozen before the loop (gc.freeze): one full collection over them takes 80-110 ms on the 2-core
+    machine, as long as the stale bound (--stale-ms), and it stops every Python thread of the process (a likely
+    cause of a 118 ms stall of the loop seen once in the ROS test). The longest collection in the loop is kept for
+    the summary (gc_max_ms)."""
+
+    def start(self) -> "GcPauses":
+        gc.collect()
+        gc.freeze()
+        self.max_s, self._t0 = 0.0, None
+        gc.callbacks.append(self._on_gc)
+        return self
+
+    def _on_gc(self, phase: str, info: dict):
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        elif self._t0 is not None:
+            self.max_s = max(self.max_s, time.perf_counter() - self._t0)
+
+    def stop(self):
+        gc.callbacks.remove(self._on_gc)
+        gc.unfreeze()
+
+
 def summarize(ctl: Controller, periods: list[float], overruns: int, ticks: int) -> dict:
     c = np.asarray(ctl.compute_s) * 1000
     p = np.asarray(periods) * 1000
@@ -1465,6 +1493,7 @@ def main(args: Args, robot=None) -> dict:
     paced = sim is None or args.realtime
     wall0 = time.monotonic()
     next_wall, prev_wall = wall0, None
+    gc_pauses = GcPauses().start()
     try:
         while True:
             now_wall = time.monotonic()
@@ -1536,12 +1565,14 @@ def main(args: Args, robot=None) -> dict:
         if robot is not None and st is not None:
             robot.write(ctl.damping_cmd(st))
     finally:
+        gc_pauses.stop()
         if watchdog is not None:
             watchdog.stop.set()
             watchdog.thread.join(1.0)
         if robot is not None and hasattr(robot, "close"):
             robot.close()
     stats = summarize(ctl, periods if paced else [], overruns, ticks)
+    stats["gc_max_ms"] = gc_pauses.max_s * 1000  # the longest garbage collection inside the loop
     if hasattr(robot, "n_bad_crc"):
         stats["bad_crc"] = robot.n_bad_crc  # /lowstate messages dropped for a wrong CRC
     if args.log:

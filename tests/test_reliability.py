@@ -326,6 +326,27 @@ def test_deploy_log_is_written_atomically(clip_dir, tmp_path):
     assert not list(log.parent.glob(".*.tmp"))
 
 
+def test_deploy_loop_collects_garbage_without_scanning_the_startup_heap(clip_dir, tmp_path):
+    """The control loop runs with the start-up objects frozen (GcPauses): a full garbage collection forced at the
+    10th read scans only what was made since, well under the 100 ms stale bound (measured: 0.02 ms); without the
+    freeze it scans this whole test process (torch, mujoco, pytest: 77 ms). The stats report the longest."""
+    import gc
+
+    class CollectingRobot(FakeRosRobot):
+        reads = 0
+
+        def read(self):
+            self.reads += 1
+            if self.reads == 10:
+                gc.collect()
+            return super().read()
+    robot = CollectingRobot(clip_dir / "a.npz", stop_at=0.6)
+    stats = D.main(deploy_args(make_checkpoint(tmp_path / "r.pt"), clip_dir / "a.npz"), robot=robot)
+    robot.close()
+    assert robot.reads > 10 and 0 < stats["gc_max_ms"] < 20, stats["gc_max_ms"]
+    assert not gc.get_freeze_count()  # unfrozen after the loop
+
+
 def _sdk_crc32(words) -> int:
     """unitree_sdk2_python's pure-Python __Crc32 (word loop, MSB first), transcribed as an independent reference."""
     crc, poly = 0xFFFFFFFF, 0x04C11DB7
