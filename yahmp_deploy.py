@@ -1242,8 +1242,9 @@ def run_sim_robot_node(args: Args, anchor: Optional[dict]):
         with lock:
             save_npz(args.sim_log, {k: np.asarray(v) for k, v in rec.items()})
     n = len(rec["t"])
-    print(f"[sim-robot] received {n} LowCmd, {n - int(np.sum(rec['crc_ok']))} with a bad CRC", flush=True)
     gc_pauses.stop()
+    print(f"[sim-robot] received {n} LowCmd, {n - int(np.sum(rec['crc_ok']))} with a bad CRC, longest garbage "
+          f"collection in the loop {gc_pauses.max_s * 1000:.2f} ms", flush=True)
     ex.shutdown(timeout_sec=1.0)
     spin_thread.join(2.0)  # out of spin() before the node goes (see RosRobot.close)
     node.destroy_node()

@@ -1639,7 +1639,7 @@ class TrackingEnv:
             elif k.startswith("tracking/"):
                 out[k] = v / steps
         C = self.lib.num_clips
-        if self.clip_sums is not None and C <= PER_CLIP_SCALARS:
+        if self.clip_sums is not None:  # allocated for libraries of at most PER_CLIP_SCALARS clips
             per_clip = np.array(values[len(s):len(s) + 4 * C]).reshape(C, 4)
             for name, (n_ep, ep_steps, clip_steps, e_sum), p in zip(self.lib.names, per_clip, values[len(s) + 4 * C:]):
                 out[f"clip/{name}/episode_length_s"] = ep_steps / n_ep * CONTROL_DT if n_ep else float("nan")

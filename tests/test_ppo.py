@@ -354,12 +354,11 @@ def test_per_clip_episode_lengths_are_the_ended_episodes_of_that_clip(env):
     old = Y.PER_CLIP_SCALARS
     try:
         Y.PER_CLIP_SCALARS = 2
-        env.step(torch.zeros(N_ENVS, 29))
-        assert not any(k.startswith("clip/") for k in env.read_stats())
         big = Y.TrackingEnv(env.args, lib=env.lib)  # built for a library over the limit: nothing accumulated per step
         assert big.clip_sums is None
         big.step(torch.zeros(N_ENVS, 29))
-        assert "episode/count" in big.read_stats()
+        s = big.read_stats()
+        assert "episode/count" in s and not any(k.startswith("clip/") for k in s)
     finally:
         Y.PER_CLIP_SCALARS = old
 
