@@ -2788,6 +2788,14 @@ def check_cuda_graphs(args: Args, steps: int = 20) -> dict:
     result = {"envs": args.num_envs, "steps": steps, "env_step_graphs_captured": captured,
               "env_step_equal_bit_for_bit": bool(torch.equal(a, b)), "env_step_max_abs_diff": float(step_diff.max()),
               "env_step_first_differing_step": int(torch.nonzero(step_diff)[0]) if bool(step_diff.any()) else None}
+    if not result["env_step_equal_bit_for_bit"]:  # is the eager step itself repeatable here (GPU physics atomics)?
+        env_c, c = rollout(False)
+        repeat_diff = (c - b).abs().amax(dim=(1, 2))
+        result.update({"env_step_eager_repeat_equal": bool(torch.equal(c, b)),
+                       "env_step_eager_repeat_max_abs_diff": float(repeat_diff.max()),
+                       "env_step_eager_repeat_first_differing_step":
+                           int(torch.nonzero(repeat_diff)[0]) if bool(repeat_diff.any()) else None})
+        del env_c, c
     del a, b
 
     def update(graphs: bool, env: TrackingEnv):
@@ -2818,7 +2826,10 @@ def check_cuda_graphs(args: Args, steps: int = 20) -> dict:
                    "ppo_update_kl_graph_vs_eager": [sa[1]["loss/kl"], sb[1]["loss/kl"]]})
     del env_b
     ok = "equal bit for bit" if result["env_step_equal_bit_for_bit"] else \
-        f"DIFFER from step {result['env_step_first_differing_step']} (max {result['env_step_max_abs_diff']:.3g})"
+        (f"DIFFER from step {result['env_step_first_differing_step']} (max {result['env_step_max_abs_diff']:.3g}; "
+         f"two eager runs: {'equal' if result['env_step_eager_repeat_equal'] else 'differ from step'} "
+         f"{result['env_step_eager_repeat_first_differing_step'] or ''}, max "
+         f"{result['env_step_eager_repeat_max_abs_diff']:.3g})")
     print(f"CUDA graphs check at {args.num_envs} envs: env step outputs over {steps} steps {ok} (graphs captured: "
           f"{captured}); PPO update parameters after a replayed update within "
           f"{result['ppo_update_max_abs_param_diff']:.3g} of the eager update's (graph replayed: {replayed})", flush=True)

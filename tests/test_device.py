@@ -59,6 +59,7 @@ def test_cuda_graphs_replay_the_eager_code():
     steps give the eager update's parameters (check_cuda_graphs, what --benchmark-compare runs first)."""
     r = yahmp_ppo.check_cuda_graphs(yahmp_ppo.Args(num_envs=64, device="cuda", motions="assets/motions"))
     assert r["env_step_graphs_captured"] and r["ppo_update_graph_replayed"], r
+    print(r)
     assert r["env_step_equal_bit_for_bit"], r
     assert r["ppo_update_max_abs_param_diff"] <= 1e-4 * max(r["ppo_update_max_abs_param"], 1.0), r
 

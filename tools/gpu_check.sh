@@ -39,7 +39,7 @@ step install 120 "$py" -c "import torch, warp, mujoco, mujoco_warp, tyro; print(
 torch.version.cuda, torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'no CUDA device'); print('warp', warp.__version__, 'mujoco', mujoco.__version__, \
 'mujoco_warp', getattr(mujoco_warp, '__version__', '?'))"
 # GPU-only tests: the CUDA graphs against the eager code, a short run of each trainer with every graph replayed
-step tests 240 "$py" -m pytest -q -x tests/test_device.py
+step tests 240 "$py" -m pytest -q -rA tests/test_device.py
 # the training benchmark (nominal flags): eager and with CUDA graphs at three sizes, one profiled iteration each
 # shellcheck disable=SC2086
 step benchmark 330 "$py" yahmp_ppo.py --benchmark --benchmark-envs $sizes --benchmark-compare \
