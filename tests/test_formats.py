@@ -148,6 +148,7 @@ def test_no_spec_or_issue_citations(repo_root):
     pattern = re.compile(r"\b" + "SP" + r"EC\b|\bissues? " + r"\d")
     files = sorted(repo_root.glob("*.py")) + sorted((repo_root / "tests").glob("*.py")) + [repo_root / "README.md",
                                                                                           repo_root / "FORMATS.md"]
+    files += sorted((repo_root / "docs").glob("*.md"))  # the README's pages
     hits = [f"{f.name}:{i + 1}" for f in files for i, line in enumerate(f.read_text().splitlines())
             if pattern.search(line)]
     assert not hits, hits

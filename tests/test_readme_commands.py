@@ -1,17 +1,20 @@
-"""Every fenced bash command of README.md, run in a tiny form, so that a README drifting from the code fails here.
+"""Every fenced bash command of README.md and of the docs/*.md pages, run in a tiny form, so that a page drifting from
+the code fails here.
 
-Each command (a `&&` chain counts as its parts) is either RUN (in a scratch folder laid out as the README
-assumes: `data/` made by the README's own convert/split commands, `runs/...` by its own training commands; tiny
+Each command (a `&&` chain counts as its parts) is either RUN (in one scratch folder laid out as the pages assume:
+`data/` made by their own convert/split commands, `runs/...` by their own training commands; tiny
 --num-envs/--iterations, 0.2 s of evaluation, --sim deployment with short phases), PARSED (ROS-only and
 multi-GPU commands: their arguments go through the script's tyro parser), CHECKED (a file the command names
 exists) or listed in NOT_RUN with the reason. A command in none of these fails the test, and so does a NOT_RUN
-entry that no README command matches.
+entry that no command of any page matches. The pages are read in a fixed order (PAGES: the README, then docs/*.md by
+name) and share the scratch folder, so a page's command may use what another page's command made (`runs/nominal`,
+`data/train.txt`); a command written on several pages is run once.
 
-The files the README tells the user to download (its "Get the released policies and motion data") are mapped
-onto ../shared where it is present ($YAHMP_SHARED points elsewhere, e.g. at a missing folder to check a lonely
+The files the pages tell the user to download (docs/motion-data.md, "Get the released policies and motion data") are
+mapped onto ../shared where it is present ($YAHMP_SHARED points elsewhere, e.g. at a missing folder to check a lonely
 clone): data/sources/<repo> -> the originals in ../shared/motions/original, policies/<file> -> ../shared/policies.
 A RUN command whose downloaded input is absent is skipped alone, and the test says which and why (a warning);
-the released YAHMP policy, where absent, is stood in for by the README's own `--export-onnx` output, so the
+the released YAHMP policy, where absent, is stood in for by the pages' own `--export-onnx` output, so the
 commands that name it still run."""
 import glob as globlib
 import os
@@ -31,13 +34,13 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("YAHMP_SHARED", ROOT.parent / "shared"))
 ORIGINALS = SHARED / "motions" / "original"
-# README download folder -> the copy of the same repository's files in ../shared (None: no copy there)
+# download folder of docs/motion-data.md -> the copy of the same repository's files in ../shared (None: no copy there)
 SOURCES = {"data/sources/LAFAN1_Retargeting_Dataset": None, "data/sources/g1-moves": "experientialtech__g1-moves",
            "data/sources/TWIST2": "amazon-far__TWIST2", "data/sources/wbc-mjlab": "wbc-mjlab__wbc-mjlab",
            "data/sources/unitree_rl_mjlab": "sesteban951__unitree_rl_mjlab", "data/sources/holosoma": None}
 POLICIES = ("g1_yahmp.onnx", "twist2_1017_25k.onnx")  # policies/<name> -> ../shared/policies/<name>
 
-NOT_RUN = {  # README command (prefix) -> why it is neither run nor parsed here
+NOT_RUN = {  # command (prefix) of a page -> why it is neither run nor parsed here
     "python3 -m venv .venv": "creates the virtual environment (.ci/run does it on a clean machine)",
     ".venv/bin/pip install -r requirements.txt": "installs the requirements (.ci/run does it)",
     "git clone https://github.com/": "downloads a public repository (the test maps data/sources/ onto ../shared)",
@@ -68,12 +71,14 @@ TINY = {
 }
 TINY["yahmp_teacher_student.py"] = list(TINY["yahmp_ppo.py"])
 TINY["yahmp_ppo.py"] += ["--benchmark-envs", "2"]  # a --benchmark sweep at 2 envs (yahmp_ppo.py's flag alone)
-RUN_DIRS = {"python yahmp_ppo.py": "runs/nominal",  # the checkpoints the later README commands name
+RUN_DIRS = {"python yahmp_ppo.py": "runs/nominal",  # the checkpoints the later commands name
             "python yahmp_ppo.py --no-residual --history 20": "runs/nores"}
 DROPPED = {"--viewer": "needs a display"}  # flags left out of the run, with the reason
 
 
-WORDS: dict[str, list[str]] = {}  # README command -> its shell words (filled by readme_commands)
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]  # the order their commands are read and run in
+WORDS: dict[str, list[str]] = {}  # command -> its shell words (filled by page_commands)
+PAGES_OF: dict[str, list[str]] = {}  # command -> the pages that hold it (filled by readme_commands)
 
 
 def command_words(cmd: str) -> list[str]:
@@ -81,11 +86,29 @@ def command_words(cmd: str) -> list[str]:
 
 
 def readme_commands() -> list[str]:
-    """The commands of the ```bash blocks (a line continues while a quote is open), `&&` chains split, trailing
-    comments dropped; each as its shell words joined by spaces (command_words() gives the words back, quoted
+    """The commands of every page of PAGES, in order, each once (the first page that holds it decides its place)."""
+    out = []
+    for page in PAGES:
+        name = str(page.relative_to(ROOT))
+        for cmd in page_commands(page):
+            if cmd not in PAGES_OF:
+                out.append(cmd)
+            PAGES_OF.setdefault(cmd, [])
+            if name not in PAGES_OF[cmd]:
+                PAGES_OF[cmd].append(name)
+    return out
+
+
+def where(cmd: str) -> str:
+    return f"`{cmd}` ({', '.join(PAGES_OF.get(cmd, []))})"
+
+
+def page_commands(page: Path) -> list[str]:
+    """The commands of the ```bash blocks of one page (a line continues while a quote is open), `&&` chains split,
+    trailing comments dropped; each as its shell words joined by spaces (command_words() gives the words back, quoted
     arguments such as --hand-force-stages "0:0.0,0.3 4000:0.0,0.6" kept whole)."""
     out = []
-    for block in re.findall(r"```bash\n(.*?)```", (ROOT / "README.md").read_text(), re.S):
+    for block in re.findall(r"```bash\n(.*?)```", page.read_text(), re.S):
         pending = ""
         for line in block.splitlines():
             pending = f"{pending}\n{line}" if pending else line
@@ -103,7 +126,7 @@ def readme_commands() -> list[str]:
                     part = []
                 else:
                     part.append(w)
-        assert not pending, f"unclosed quote in a README command: {pending!r}"
+        assert not pending, f"unclosed quote in a command of {page.name}: {pending!r}"
     return out
 
 
@@ -128,10 +151,13 @@ def classify(cmd: str) -> tuple[str, str]:
 def test_every_readme_command_is_covered():
     cmds = readme_commands()
     assert len(cmds) > 25
-    unknown = [c for c in cmds if classify(c)[0] == "unknown"]
-    assert not unknown, f"README commands neither run, parsed nor listed in NOT_RUN: {unknown}"
+    pages = {page for c in cmds for page in PAGES_OF[c]}
+    assert pages == {str(p.relative_to(ROOT)) for p in PAGES if page_commands(p)}
+    assert "README.md" in pages and len(pages) > 4, pages  # the README and the docs pages with commands
+    unknown = [where(c) for c in cmds if classify(c)[0] == "unknown"]
+    assert not unknown, f"commands neither run, parsed nor listed in NOT_RUN: {unknown}"
     stale = [k for k in list(NOT_RUN) + list(CHECKED) if not any(c.startswith(k) for c in cmds)]
-    assert not stale, f"NOT_RUN / CHECKED entries that no README command matches: {stale}"
+    assert not stale, f"NOT_RUN / CHECKED entries that no command of any page matches: {stale}"
     for cmd, path in CHECKED.items():
         assert path.exists(), f"{cmd}: {path} does not exist"
 
@@ -147,7 +173,7 @@ def _gl_env() -> dict:
 
 
 def _sources(work: Path):
-    """The source files the README's convert commands name, small (1 s of a built-in clip)."""
+    """The source files the pages' convert commands name, small (1 s of a built-in clip)."""
     with np.load(ROOT / "assets" / "motions" / "squat_slow.npz") as z:
         q, pos, quat = z["joint_pos"][:50], z["body_pos_w"][:50, 0], z["body_quat_w"][:50, 0]
         mjlab = {k: z[k][:50] if z[k].ndim else z[k] for k in z.files}
@@ -163,8 +189,8 @@ def _sources(work: Path):
 
 
 def _downloads(work: Path) -> dict:
-    """Lay out the README's downloads in `work` from ../shared where it has them: data/sources/<repo> and
-    policies/<file> as links. Returns {README path: why it is absent} for the rest."""
+    """Lay out the pages' downloads in `work` from ../shared where it has them: data/sources/<repo> and
+    policies/<file> as links. Returns {path of the pages: why it is absent} for the rest."""
     absent = {}
     (work / "data" / "sources").mkdir(parents=True)
     for path, copy in SOURCES.items():
@@ -176,7 +202,7 @@ def _downloads(work: Path) -> dict:
     for name in POLICIES:
         if (SHARED / "policies" / name).is_file():
             (work / "policies" / name).symlink_to(SHARED / "policies" / name)
-        elif name == "g1_yahmp.onnx":  # a stand-in with the same metadata, made by the README's --export-onnx
+        elif name == "g1_yahmp.onnx":  # a stand-in with the same metadata, made by the pages' --export-onnx
             (work / "policies" / name).symlink_to(work / "runs/nominal/checkpoint.onnx")
             print(f"policies/{name}: {SHARED / 'policies' / name} is absent; runs/nominal/checkpoint.onnx stands in")
         else:
@@ -185,7 +211,7 @@ def _downloads(work: Path) -> dict:
 
 
 def _absent_input(args: list[str], absent: dict, work: Path):
-    """(README path, why) of the first downloaded input of a command that is not there, else None."""
+    """(path of the pages, why) of the first downloaded input of a command that is not there, else None."""
     for a in args:
         for path, why in absent.items():
             if a == path or a.startswith(path + "/"):
@@ -209,8 +235,9 @@ def _parse(script: str, args: list[str]):
 
 
 def test_readme_commands_parse(capsys):
-    """Fast (the default suite): every README command of the scripts, run or parsed by test_readme_commands_run, has
-    arguments its script's parser takes, so a renamed or removed flag fails here at once."""
+    """Fast (the default suite): every command of the scripts on the README and the docs pages, run or parsed by
+    test_readme_commands_run, has arguments its script's parser takes, so a renamed or removed flag fails here at
+    once."""
     failed = []
     for cmd in readme_commands():
         kind, _ = classify(cmd)
@@ -221,17 +248,19 @@ def test_readme_commands_parse(capsys):
         try:
             _parse(script, [w for w in words[words.index(script) + 1:] if w not in DROPPED])
         except SystemExit as e:
-            failed.append(f"`{cmd}` (exit {e.code}): {capsys.readouterr().err.strip()[-300:]}")
-    assert not failed, "README commands the scripts' parsers refuse:\n" + "\n".join(failed)
+            failed.append(f"{where(cmd)} (exit {e.code}): {capsys.readouterr().err.strip()[-300:]}")
+    assert not failed, "commands the scripts' parsers refuse:\n" + "\n".join(failed)
 
 
 @pytest.mark.skipif(not os.environ.get("YAHMP_SLOW"),
-                    reason="slow (every README command run, about 4 min on 2 CPU cores; CI runs it): YAHMP_SLOW=1")
+                    reason="slow (every command of the README and docs/ run, about 4 min on 2 CPU cores; CI runs it): "
+                           "YAHMP_SLOW=1")
 def test_readme_commands_run(tmp_path):
-    """Runs (or parses) every README command in dependency order: motions, training, evaluation, deployment."""
+    """Runs (or parses) every command of the README and the docs pages in dependency order: motions, training,
+    evaluation, deployment (within each, the README's first, then the pages' in PAGES order), in one scratch folder."""
     work = tmp_path
     (work / "assets").symlink_to(ROOT / "assets")  # the scripts' default --motions assets/motions
-    (work / "docs").symlink_to(ROOT / "docs")  # clip lists and the developer set's categories the README names
+    (work / "docs").symlink_to(ROOT / "docs")  # clip lists and the developer set's categories the pages name
     _sources(work)
     absent = _downloads(work)
     skipped = []
@@ -239,7 +268,13 @@ def test_readme_commands_run(tmp_path):
     order = {"yahmp_motions.py": 0, "yahmp_ppo.py": 1, "yahmp_teacher_student.py": 1, "yahmp_eval.py": 2,
              "yahmp_deploy.py": 3}
     cmds = [(c, *classify(c)) for c in readme_commands()]
-    runs = sorted([x for x in cmds if x[1] == "run"], key=lambda x: order[x[2]])
+
+    def rank(x):  # every page's convert before any info/split (they read the clips all converts made)
+        words = command_words(x[0])
+        later = x[2] == "yahmp_motions.py" and words[words.index(x[2]) + 1] != "convert"
+        return order[x[2]] + 0.5 * later
+
+    runs = sorted([x for x in cmds if x[1] == "run"], key=rank)
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
     env["PYTHONWARNINGS"] = "ignore"
     for i, (cmd, _, script) in enumerate(runs):
@@ -248,7 +283,7 @@ def test_readme_commands_run(tmp_path):
         missing = _absent_input(args, absent, work)
         if missing:  # this command alone; the rest still run
             skipped.append((cmd, *missing))
-            print(f"skipped `{cmd}`: {missing[0]}: {missing[1]}")
+            print(f"skipped {where(cmd)}: {missing[0]}: {missing[1]}")
             continue
         subst = {"runs/X/checkpoint.pt": "runs/nominal/checkpoint.pt", "runs/x/model.pt": "runs/nominal/checkpoint.pt",
                  "A.pt": "runs/nominal/checkpoint.pt"}
@@ -276,14 +311,14 @@ def test_readme_commands_run(tmp_path):
             shutil.copy(work / "data/clips/squat1.npz", work / "clips/dance.npz")
         r = subprocess.run([sys.executable, str(ROOT / script), *args, *extra], cwd=work, capture_output=True,
                            text=True, timeout=600, env={**env, **{k: v for k, v in gl.items() if k != "no_gl"}})
-        assert r.returncode == 0, f"README command `{cmd}` failed (rc {r.returncode}):\n{(r.stdout + r.stderr)[-3000:]}"
+        assert r.returncode == 0, f"command {where(cmd)} failed (rc {r.returncode}):\n{(r.stdout + r.stderr)[-3000:]}"
         if script == "yahmp_eval.py" and "--video" in args:
             assert list((work / "runs/eval_a").glob("video_*")), f"`{cmd}` wrote no video"
     assert (work / "runs/nominal/checkpoint.onnx").exists() and (work / "runs/nores/checkpoint.pt").exists()
     assert (work / "runs/eval_a/summary.json").exists() and (work / "data/train.txt").exists()
     if skipped:  # said, not hidden: which commands did not run here and why
-        warnings.warn("README commands skipped (a downloaded input is absent):\n" +
-                      "\n".join(f"  `{cmd}`: {path}: {why}" for cmd, path, why in skipped))
+        warnings.warn("commands skipped (a downloaded input is absent):\n" +
+                      "\n".join(f"  {where(cmd)}: {path}: {why}" for cmd, path, why in skipped))
     assert all(path.startswith(("data/sources/", "policies/")) for _, path, _ in skipped)
     # ROS-only and multi-GPU commands: their arguments parse (the scripts' own tyro parsers)
     import yahmp_deploy as D
