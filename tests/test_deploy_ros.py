@@ -9,7 +9,7 @@ when the build is impossible (no cmake or c++, no package index), or failed with
 
 The timing-sensitive tests run twice: on the machine as it is, and with one spinning process per core on top
 (`cpu_stress`). Their tolerances come from the measured stale-to-damping distribution (tests/measure_watchdog.py,
-README "Safety"): SCHED_FIFO, 200 trials on 2 cores with the stress, p99 101.3 ms, max 101.5 ms for the 100 ms
+docs/robot.md "5. Safety"): SCHED_FIFO, 200 trials on 2 cores with the stress, p99 101.3 ms, max 101.5 ms for the 100 ms
 bound."""
 import fcntl
 import os

@@ -1,6 +1,6 @@
-"""The README and the docs/*.md pages link to what exists: every relative link points at a file of the repository
-(a `#section` at a heading of the page it names), and every image is a file that opens as an image. Fenced code
-and inline code are not links; http(s) and mailto links are not checked (no network here)."""
+"""The README, the docs/*.md pages and FORMATS.md link to what exists: every relative link points at a file of the
+repository (a `#section` at a heading of the page it names), and every image is a file that opens as an image.
+Fenced code and inline code are not links; http(s) and mailto links are not checked (no network here)."""
 import re
 import warnings
 from pathlib import Path
@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
-PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "FORMATS.md"]  # FORMATS.md links them too
 # pages written on another branch, which the README links already: absent here is allowed (said in a warning),
 # present they are checked like every other target
 PENDING = {"docs/study.md"}
@@ -50,7 +50,7 @@ def anchors(page: Path) -> set[str]:
 
 def test_the_pages_exist_and_have_links():
     names = {str(p.relative_to(ROOT)) for p in PAGES}
-    assert "README.md" in names and len(names) >= 8, names  # the README and its seven docs pages at least
+    assert "README.md" in names and len(names) >= 9, names  # the README, its seven docs pages at least, FORMATS.md
     assert all(links(p) for p in PAGES), [str(p.relative_to(ROOT)) for p in PAGES if not links(p)]
 
 

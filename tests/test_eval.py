@@ -252,7 +252,7 @@ def test_main_end_to_end_and_refusals(model, tmp_path):
 
 
 def test_one_policy_several_wrist_refs_and_parse_time_choices(model, tmp_path, capsys):
-    """--wrist-ref zero,recorded with one policy: one row per value (the README's Results command); the zeroed row
+    """--wrist-ref zero,recorded with one policy: one row per value (the command of docs/results.md); the zeroed row
     equals a run with --wrist-ref zero alone. --sim is a choice tyro checks while parsing (before any clip loads)."""
     clips = tmp_path / "clips"; clips.mkdir()
     save_clip(model, clips / "a.npz", make_clip(model, T=30, amp=0.3))

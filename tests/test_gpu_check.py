@@ -1,5 +1,5 @@
 """tools/gpu_check.sh, the one command that measures a GPU machine, run on the CPU at tiny sizes: every step runs
-and exits 0 (the GPU-only tests skip), and the files it promises are there with the figures README Performance
+and exits 0 (the GPU-only tests skip), and the files it promises are there with the figures docs/performance.md
 reads from them."""
 import json
 import os

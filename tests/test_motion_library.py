@@ -1,4 +1,4 @@
-"""yahmp_ppo.MotionLibrary (README "Performance", motion library memory): compact storage of the tracked bodies, exact fp32 command, per-clip
+"""yahmp_ppo.MotionLibrary (docs/performance.md "Motion library memory"): compact storage of the tracked bodies, exact fp32 command, per-clip
 offsets of a library of a few hundred clips, the bytes-per-frame budget. CPU, seconds."""
 import math
 import time

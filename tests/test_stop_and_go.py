@@ -1,4 +1,4 @@
-"""Stop and go (README "Stopping and resuming"), on real training processes (CPU, --sim mujoco, 4 envs): SIGINT and
+"""Stop and go (docs/training.md "Stopping and resuming"), on real training processes (CPU, --sim mujoco, 4 envs): SIGINT and
 SIGTERM sent at a random time inside an iteration end the run after that iteration, exit 130 / 143 without a
 traceback, and leave the checkpoint of that iteration (equal, bit for bit, to an uninterrupted run's at the same
 iteration: iteration, env steps, optimizer, normalizers, sampler, RNG, learning rate), which resumes to the target;

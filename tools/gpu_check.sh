@@ -1,6 +1,6 @@
 #!/bin/bash
 # tools/gpu_check.sh [OUT]: one short run on a GPU machine that checks the install and measures every GPU figure of
-# README "Performance": the GPU-only tests, the training benchmark (4,096 / 8,192 / 16,384 envs, each with and
+# docs/performance.md: the GPU-only tests, the training benchmark (4,096 / 8,192 / 16,384 envs, each with and
 # without CUDA graphs after checking that both give the same step outputs, one profiled iteration each), and the
 # evaluation's speed over 41 and over 1,024 worlds. Each step runs under its own timeout (about 8 minutes in all on
 # an H100); a step that fails or times out is recorded and the next one runs. Everything lands in OUT (default
@@ -8,7 +8,7 @@
 #
 #   MOTIONS=data/clips bash tools/gpu_check.sh runs/gpu_check     # the clips to train and evaluate on
 #
-# MOTIONS defaults to data/clips (README "Get motion data") where it exists, else the built-in assets/motions.
+# MOTIONS defaults to data/clips (docs/motion-data.md "Get motion data") where it exists, else the built-in assets/motions.
 # SIZES, ITERATIONS, EVAL_WORLDS and EVAL_SECONDS shrink the run (tests/test_gpu_check.py runs it so on the CPU);
 # STEPS="tests benchmark" runs only those steps (into the same OUT: the summary takes what is there).
 set -u
