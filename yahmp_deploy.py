@@ -6,7 +6,7 @@ control loop against MuJoCo (sim-to-sim).
     python yahmp_deploy.py --onnx policies/g1_yahmp.onnx --wrist-ref zero --motion clip.npz --sim --autostart
     python yahmp_deploy.py --sim-robot-node                                      # MuJoCo G1 as a ROS 2 node
 
-Control loop (paper Sec. "Real-Robot Evaluation"; README "4. Start"), one tick every 20 ms on a monotonic clock:
+Control loop (paper Sec. "Real-Robot Evaluation"; docs/robot.md "4. Start"), one tick every 20 ms on a monotonic clock:
   wait (fresh /lowstate) -> damp_init (kp 0, kd small) -> approach (smoothstep from the measured pose to the first
   reference frame's joints) -> hold (until the start trigger) -> policy (50 Hz; paper eqs. 1-6) -> end (the policy
   tracks the last frame held still, or a blend to the default pose) -> damping -> exit.
@@ -800,7 +800,7 @@ def parse_combo(s: str) -> frozenset:
 
 
 # ======================================================================================================
-# CONTROLLER: the state machine of README "4. Start" (pure logic: state dict in, command dict out)
+# CONTROLLER: the state machine of docs/robot.md "4. Start" (pure logic: state dict in, command dict out)
 # ======================================================================================================
 class Controller:
     """tick(state, now) -> command dict (29 joints: q, dq, kp, kd, tau; mode_pr, mode_machine) or None.

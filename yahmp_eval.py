@@ -53,7 +53,7 @@ class Args:
     ckpt: list[str] = field(default_factory=list)
     """checkpoints (yahmp-1 format) to evaluate; the first policy given (checkpoints first, then ONNX) is the reference"""
     onnx: list[str] = field(default_factory=list)
-    """ONNX policies with YAHMP metadata (e.g. the released policies/g1_yahmp.onnx: README "Get the released policies"), evaluated with the same protocol"""
+    """ONNX policies with YAHMP metadata (e.g. the released policies/g1_yahmp.onnx: docs/motion-data.md "Released policies"), evaluated with the same protocol"""
     twist2: list[str] = field(default_factory=list)
     """TWIST2 low-level ONNX policies (e.g. the released policies/twist2_1017_25k.onnx, input [N, 1432]), run with TWIST2's own observation, default pose, PD gains, action scale and clipping under the same protocol (listed after --ckpt and --onnx policies); --sim mujoco only"""
     motions: str = "assets/motions"

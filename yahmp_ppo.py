@@ -2537,7 +2537,7 @@ def setup_device(args: Args) -> tuple[torch.device, int, int]:
     torch.backends.cudnn.benchmark = True
     if device.type == "cpu":  # Warp's CPU device is serial: one torch thread avoids oversubscribing small machines.
         # C MuJoCo (--sim mujoco) steps on its own pool, idle while torch runs: the PPO update gets every core
-        # (2 cores: update 4.2 -> 2.4 s per iteration of 256 envs, README "Learning without a GPU")
+        # (2 cores: update 4.2 -> 2.4 s per iteration of 256 envs, docs/performance.md "On the CPU")
         torch.set_num_threads(torch.get_num_threads() if args.sim == "mujoco" and world_size == 1 else 1)
     return device, rank, world_size
 
