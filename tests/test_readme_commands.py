@@ -91,7 +91,7 @@ def readme_commands() -> list[str]:
     for page in PAGES:
         name = str(page.relative_to(ROOT))
         for cmd in page_commands(page):
-            if cmd not in PAGES_OF:
+            if cmd not in out:
                 out.append(cmd)
             PAGES_OF.setdefault(cmd, [])
             if name not in PAGES_OF[cmd]:
@@ -150,7 +150,7 @@ def classify(cmd: str) -> tuple[str, str]:
 
 def test_every_readme_command_is_covered():
     cmds = readme_commands()
-    assert len(cmds) > 25
+    assert len(cmds) > 25 and cmds == readme_commands()  # the same list however often it is read
     pages = {page for c in cmds for page in PAGES_OF[c]}
     assert pages == {str(p.relative_to(ROOT)) for p in PAGES if page_commands(p)}
     assert "README.md" in pages and len(pages) > 4, pages  # the README and the docs pages with commands
@@ -238,11 +238,12 @@ def test_readme_commands_parse(capsys):
     """Fast (the default suite): every command of the scripts on the README and the docs pages, run or parsed by
     test_readme_commands_run, has arguments its script's parser takes, so a renamed or removed flag fails here at
     once."""
-    failed = []
+    failed, parsed = [], 0
     for cmd in readme_commands():
         kind, _ = classify(cmd)
         if kind not in ("run", "parse"):
             continue
+        parsed += 1
         words = command_words(cmd)
         script = next(w for w in words if w.startswith("yahmp_"))
         try:
@@ -250,6 +251,7 @@ def test_readme_commands_parse(capsys):
         except SystemExit as e:
             failed.append(f"{where(cmd)} (exit {e.code}): {capsys.readouterr().err.strip()[-300:]}")
     assert not failed, "commands the scripts' parsers refuse:\n" + "\n".join(failed)
+    assert parsed > 40, parsed  # the scripts' commands of every page (46 today)
 
 
 @pytest.mark.skipif(not os.environ.get("YAHMP_SLOW"),
