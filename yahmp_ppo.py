@@ -372,7 +372,7 @@ def resolve_motion_paths(spec: str) -> list[Path]:
     else:
         paths = [Path(x) for x in sorted(glob.glob(spec, recursive=True)) if x.endswith(".npz")]
     if not paths:
-        raise SystemExit(f"error: {spec}: no motion clips found (a .npz, a directory, a .txt list or a glob)")
+        raise SystemExit(f"error: --motions {spec}: no motion clips found (a .npz, a directory, a .txt list or a glob)")
     return paths
 
 
@@ -2382,7 +2382,8 @@ class RunGuard:
 
 def resume_command(args, resume_dir: Path, world_size: int) -> str:
     """The command line that continues this run: --resume of its folder, plus the settings a resume takes from the
-    command line rather than from the checkpoint (device, backend, save and log intervals) where not the default."""
+    command line rather than from the checkpoint (device, backend, save and log intervals, CUDA graphs: RESUME_USES)
+    where not the default."""
     script = ["torchrun", "--nproc_per_node", str(world_size)] if world_size > 1 else ["python"]
     words = script + [Path(__file__).name, "--resume", str(resume_dir)]
     default = resolve_device(Args.device)
@@ -2393,6 +2394,8 @@ def resume_command(args, resume_dir: Path, world_size: int) -> str:
     for k in ("save_every", "log_every"):
         if getattr(args, k) != getattr(Args, k):
             words += [f"--{k.replace('_', '-')}", str(getattr(args, k))]
+    if args.cuda_graphs:
+        words.append("--cuda-graphs")
     return " ".join(shlex.quote(w) for w in words)
 
 
@@ -2426,11 +2429,38 @@ def hand_force_range(stages: list[tuple[int, float, float]], iteration: int) -> 
 
 
 DESIGN_FLAGS = ("ref_vel", "history", "residual", "actuation", "hand_force", "future")  # a resumed run keeps its own
+# what a resume takes from the command line (README "Stopping and resuming"): where and how it runs, how often it
+# saves and logs, and (when given) --iterations, the new total; every other flag is the checkpoint's
+RESUME_USES = ("resume", "device", "sim", "cuda_graphs", "run_dir", "overwrite", "save_every", "log_every",
+               "export_onnx", "benchmark", "benchmark_iterations", "benchmark_envs", "benchmark_compare",
+               "benchmark_profile")
 
 
-def check_writable(path: Path, what: str):
-    """Stop with `error: <path>: ...` unless a file can be created in the folder `path` (existing or to be made):
-    a probe file in its nearest existing ancestor, so a read-only place fails here, before any work."""
+def resume_flags(args, saved: dict):
+    """--resume: args take the checkpoint's configuration `saved`, but for RESUME_USES and a given --iterations.
+    A flag given with another value than the checkpoint's is refused (the resumed run would not use it: drop it, or
+    start a new run); one left at its default where the checkpoint's differs is named in one line, "kept from the
+    checkpoint: --motions X, ...". Flags the checkpoint does not record keep the command line's value."""
+    kept = []
+    for k, v in saved.items():
+        if k in RESUME_USES or not hasattr(args, k):
+            continue
+        given, default, flag = getattr(args, k), getattr(type(args), k), "--" + k.replace("_", "-")
+        if given == v or (k == "iterations" and given != default):  # --iterations N: the run's new total
+            continue
+        if given != default:
+            what = "design" if k in DESIGN_FLAGS else "configuration"
+            raise SystemExit(f"error: {args.resume}: {flag} {given} differs from the checkpoint's {v}; a resumed run "
+                             f"keeps its {what} (drop the flag, or start a new run)")
+        kept.append(f"{flag} {v}")
+        setattr(args, k, v)
+    if kept and os.environ.get("RANK", "0") == "0":
+        print(f"kept from the checkpoint: {', '.join(kept)}", flush=True)
+
+
+def check_writable(path: Path, what: str, flag: str):
+    """Stop with `error: <flag> <path>: ...` unless a file can be created in the folder `path` (existing or to be
+    made): a probe file in its nearest existing ancestor, so a read-only place fails here, before any work."""
     base = Path(path).absolute()
     while not base.exists():
         base = base.parent
@@ -2441,7 +2471,7 @@ def check_writable(path: Path, what: str):
         os.close(fd)
         os.unlink(probe)
     except OSError as e:
-        raise SystemExit(f"error: {path}: cannot write the {what} ({e.strerror or e})") from None
+        raise SystemExit(f"error: {flag} {path}: cannot write the {what} ({e.strerror or e})") from None
 
 
 def check_run_dir(run_dir: Path, overwrite: bool):
@@ -2449,7 +2479,7 @@ def check_run_dir(run_dir: Path, overwrite: bool):
     any work, the folder is made once the motions have loaded (a failed start leaves nothing behind)."""
     if run_dir.exists() and any(run_dir.iterdir()) and not overwrite:
         raise SystemExit(f"error: {run_dir} exists; pass --overwrite to write into it")
-    check_writable(run_dir, "run directory")
+    check_writable(run_dir, "run directory", "--run-dir")
 
 
 def check_rank_split(args, world_size: int):
@@ -2476,23 +2506,60 @@ def prepare_run_dir(run_dir: Path, args: Args):
     write_atomic(run_dir / "config.json", json.dumps(dataclasses.asdict(args), indent=2))
 
 
+def check_range(args, name: str, lo: float, hi: float = math.inf, why: str = "", above: bool = False):
+    """A one-line error naming --name unless lo <= its value <= hi (lo < value with `above`; NaN and infinity never
+    pass); a tuple flag: each of its values; None (an optional flag left unset) passes."""
+    values = getattr(args, name)
+    num = lambda x: f"{x:g}" if isinstance(x, float) else str(x)  # noqa: E731
+    for v in values if isinstance(values, tuple) else (values,):
+        finite = not isinstance(v, float) or math.isfinite(v)
+        if v is not None and not (finite and (lo < v if above else lo <= v) and v <= hi):
+            bound = f"{'>' if above else '>='} {num(lo)}" + (f" and <= {num(hi)}" if hi < math.inf else "")
+            raise SystemExit(f"error: --{name.replace('_', '-')} {v}: must be {bound}" + (f" ({why})" if why else ""))
+
+
+MAX_ENVS = 2**20  # more simulated robots than any GPU holds (8,192 use a few GiB)
+
+
 def validate(args: Args):
-    if args.iterations < 1:
-        raise SystemExit(f"error: --iterations must be >= 1 (got {args.iterations})")
-    if args.history != 0 and args.history < 4:
-        raise SystemExit("error: --history must be 0 or >= 4 (the conv encoder needs 4 steps)")
-    if args.future < 0:
-        raise SystemExit("error: --future must be >= 0 (0 = no future commands)")
+    """The command line checked before any work: every number in its range, the paths there (an output folder
+    writable); a bad value is a one-line error naming its flag (tests/test_flags.py tries 0, a negative value, NaN,
+    a huge value and bad paths on every flag). A resumed run's motions are its checkpoint's (resume_config)."""
+    for name in ("iterations", "update_epochs", "num_minibatches", "save_every", "log_every", "benchmark_iterations"):
+        check_range(args, name, 1)
+    for name in ("num_envs", "benchmark_envs"):
+        check_range(args, name, 1, MAX_ENVS, "more robots than any GPU holds")
+    check_range(args, "num_steps", 1, 1000, "20 s of rollout per iteration")
+    if args.history != 0:
+        check_range(args, "history", 4, 100, "0 = no history; the conv encoder needs 4 steps; 100 = 2 s")
+    check_range(args, "future", 0, 100, "0 = no future commands; 100 = 8 s ahead")
+    check_range(args, "seed", 0, 2**31 - 1, "numpy seeds are 32-bit; each torchrun rank adds its rank")
+    check_range(args, "max_episode_s", CONTROL_DT, 86400.0, "at least one control step")
+    for name in ("nconmax", "njmax"):
+        check_range(args, name, 1, 4096, "a G1 world needs about 30 contacts and 150 rows")
+    for name in ("gamma", "gae_lambda"):
+        check_range(args, name, 0.0, 1.0)
+    for name in ("learning_rate", "lr_max", "desired_kl", "clip_coef", "max_grad_norm"):
+        check_range(args, name, 0.0, above=True)
+    for name in ("lr_min", "vf_coef", "ent_coef"):
+        check_range(args, name, 0.0)
+    check_range(args, "init_std", 0.0, 10.0, "in action units: 10 throws every joint past its range", above=True)
+    check_range(args, "learning_rate", args.lr_min, args.lr_max, "within --lr-min and --lr-max, the adaptive rule's "
+                "floor and ceiling")
     if args.hand_force_stages is not None:
         if not args.hand_force:
             raise SystemExit("error: --hand-force-stages needs --hand-force")
         parse_hand_force_stages(args.hand_force_stages)
-    if args.num_envs < 1 or args.num_steps < 1 or args.num_minibatches < 1:
-        raise SystemExit("error: --num-envs, --num-steps and --num-minibatches must be positive")
-    if args.save_every < 1 or args.log_every < 1:
-        raise SystemExit("error: --save-every and --log-every must be >= 1")
     if (args.num_envs * args.num_steps) % args.num_minibatches:
         raise SystemExit("error: num_envs x num_steps must be divisible by --num-minibatches")
+    if args.resume is None and args.export_onnx is None:
+        resolve_motion_paths(args.motions)
+    elif args.resume is not None and not Path(args.resume).is_file():  # a run directory: resumed or started there
+        check_writable(Path(args.resume), "run directory", "--resume")
+    if args.run_dir is not None:
+        check_writable(Path(args.run_dir), "run directory" if not args.benchmark else "benchmark folder", "--run-dir")
+    if args.export_onnx is not None and not Path(args.export_onnx).is_file():
+        raise SystemExit(f"error: --export-onnx {args.export_onnx}: no such checkpoint file")
 
 
 def seed_everything(seed: int):
@@ -2564,7 +2631,7 @@ def resume_target(args, candidates: list[str]) -> bool:
 
 def resume_config(args: Args) -> Optional[dict]:
     """--resume: the checkpoint (or a run directory's, resume_target), read and checked; args take the run's own
-    configuration (design flags given on the command line must agree with it), the run's own folder by default.
+    configuration (resume_flags: a flag given on the command line must agree with it), its own folder by default.
     None without --resume, or for a fresh run in a directory with no checkpoint yet."""
     if not args.resume or not resume_target(args, ["checkpoint.pt"]):
         return None
@@ -2574,19 +2641,7 @@ def resume_config(args: Args) -> Optional[dict]:
     m = ckpt["meta"]
     if m["joint_names"] != JOINT_NAMES or m["physics_dt"] != PHYSICS_DT or m["control_dt"] != CONTROL_DT:
         raise SystemExit(f"error: {args.resume}: joint names or time steps differ from this model's")
-    keep = {"resume", "device", "sim", "run_dir", "overwrite", "save_every", "log_every", "benchmark"}
-    saved = ckpt["config"]
-    for k in DESIGN_FLAGS:  # a design flag on the command line must agree with the run's
-        given, default = getattr(args, k), getattr(Args, k)
-        if k in saved and given != default and given != saved[k]:
-            raise SystemExit(f"error: {args.resume}: --{k.replace('_', '-')} {given} differs from the checkpoint's "
-                             f"{saved[k]}; a resumed run keeps its design (drop the flag, or start a new run)")
-    cli_iterations = args.iterations
-    for k, v in saved.items():  # the run continues with its own configuration
-        if k not in keep and hasattr(args, k):
-            setattr(args, k, v)
-    if cli_iterations != Args.iterations:  # --iterations on the command line: the new total
-        args.iterations = cli_iterations
+    resume_flags(args, ckpt["config"])
     own_dir = Path(args.resume).resolve().parent
     if args.run_dir is None:
         args.run_dir = str(own_dir)
@@ -2853,7 +2908,7 @@ def benchmark_sweep(args: Args) -> list[dict]:
     out = Path(args.run_dir or f"runs/benchmark-{time.strftime('%Y%m%d-%H%M%S')}")
     if (out / "benchmark.json").exists() and not args.overwrite:
         raise SystemExit(f"error: {out / 'benchmark.json'} exists; pass --overwrite to replace it")
-    check_writable(out, "benchmark folder")
+    check_writable(out, "benchmark folder", "--run-dir")
     rows = []
     for n in sizes:
         one = dataclasses.replace(args, num_envs=n, benchmark_envs=())
@@ -2883,6 +2938,7 @@ def benchmark_sweep(args: Args) -> list[dict]:
 
 def main(args: Args, stop: Optional[StopSignals] = None):
     """--export-onnx, --benchmark (benchmark_sweep), or training (train; stop: the entry point's StopSignals)."""
+    validate(args)
     if args.export_onnx:
         print(f"wrote {export_onnx(args.export_onnx, args.overwrite)}")
         return None

@@ -43,15 +43,17 @@ def clip_dir(tmp_path_factory) -> Path:
     return d
 
 
+SMALL = dict(num_envs=2, num_steps=4, num_minibatches=2, update_epochs=1, device="cpu", iterations=1)
+
+
 def small(cls, motions, **kw):
-    return cls(**{**dict(motions=str(motions), num_envs=2, num_steps=4, num_minibatches=2, update_epochs=1,
-                         device="cpu", iterations=1), **kw})
+    return cls(**{**SMALL, "motions": str(motions), **kw})
 
 
 def fake_checkpoint(path: Path, mod=P, fmt="yahmp-1", **config) -> Path:
-    """A checkpoint with the format, config and meta a resume reads first (no weights: every refusal tested here
-    must come before they are loaded)."""
-    args = mod.Args(**config)
+    """A checkpoint with the format, config (small()'s, as a resume with the same flags) and meta a resume reads first
+    (no weights: every refusal tested here must come before they are loaded)."""
+    args = mod.Args(**{**SMALL, **config})
     meta = mod.checkpoint_meta(args) if fmt == "yahmp-1" else TS.teacher_meta(args)
     path.parent.mkdir(parents=True, exist_ok=True)
     torch.save({"format": fmt, "iteration": 1, "env_steps": 8, "config": dataclasses.asdict(args), "meta": meta}, path)
@@ -107,9 +109,9 @@ def test_failed_start_leaves_no_run_dir(mod, tmp_path):
 
 @pytest.mark.parametrize("mod", [P, TS], ids=["ppo", "teacher_student"])
 def test_unwritable_run_dir_and_negative_iterations(mod, clip_dir, tmp_path):
-    with pytest.raises(SystemExit, match=f"error: {UNWRITABLE}/run: cannot write the run directory"):
+    with pytest.raises(SystemExit, match=f"error: --run-dir {UNWRITABLE}/run: cannot write the run directory"):
         mod.main(small(mod.Args, clip_dir, run_dir=f"{UNWRITABLE}/run"))
-    with pytest.raises(SystemExit, match=r"error: --iterations must be >= 1 \(got -1\)"):
+    with pytest.raises(SystemExit, match=r"error: --iterations -1: must be >= 1"):
         mod.main(small(mod.Args, clip_dir, run_dir=str(tmp_path / "r"), iterations=-1))
     assert not (tmp_path / "r").exists()
 
