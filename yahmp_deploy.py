@@ -500,12 +500,14 @@ def expand_library(paths) -> list[Path]:
                     out += expand_library([str((p.parent / line) if not Path(line).is_absolute() else line)])
         elif p.is_dir():
             out += sorted(p.rglob("*.npz"))
-        elif p.is_file():
+        elif p.is_file() and p.suffix == ".npz":
             out.append(p)
+        elif p.is_file():
+            raise SystemExit(f"error: --motion {p}: not a .npz clip or a .txt list")
         else:
             hits = sorted(glob.glob(str(p), recursive=True))
             if not hits:
-                raise SystemExit(f"error: {p}: no such motion file")
+                raise SystemExit(f"error: --motion {p}: no such motion file")
             out += [Path(h) for h in hits]
     return out
 
@@ -1365,12 +1367,12 @@ class Watchdog:
                 self.fired_at = now
 
 
-def check_output(path: str, what: str) -> Path:
+def check_output(path: str, what: str, flag: str) -> Path:
     """Stop now (before the robot moves) unless a file can be created beside `path`: a probe file in the nearest
     existing folder above it."""
     p = Path(path).absolute()
     if p.is_dir():
-        raise SystemExit(f"error: {path}: is a folder; {what} takes a file name")
+        raise SystemExit(f"error: {flag} {path}: is a folder; the {what} takes a file name")
     base = p.parent
     while not base.exists():
         base = base.parent
@@ -1381,8 +1383,51 @@ def check_output(path: str, what: str) -> Path:
         os.close(fd)
         os.unlink(probe)
     except OSError as e:
-        raise SystemExit(f"error: {path}: cannot write the {what} ({e.strerror or e})") from None
+        raise SystemExit(f"error: {flag} {path}: cannot write the {what} ({e.strerror or e})") from None
     return p
+
+
+def check_range(args, name: str, lo: float, hi: float = math.inf, why: str = "", above: bool = False):
+    """A one-line error naming --name unless lo <= its value <= hi (lo < value with `above`; NaN and infinity never
+    pass); a tuple flag: each of its values; None (an optional flag left unset) passes."""
+    values = getattr(args, name)
+    num = lambda x: f"{x:g}" if isinstance(x, float) else str(x)  # noqa: E731
+    for v in values if isinstance(values, tuple) else (values,):
+        finite = not isinstance(v, float) or math.isfinite(v)
+        if v is not None and not (finite and (lo < v if above else lo <= v) and v <= hi):
+            bound = f"{'>' if above else '>='} {num(lo)}" + (f" and <= {num(hi)}" if hi < math.inf else "")
+            raise SystemExit(f"error: --{name.replace('_', '-')} {v}: must be {bound}" + (f" ({why})" if why else ""))
+
+
+def validate(args: Args):
+    """The command line checked before the robot moves: every number in its range (a NaN bound would switch a safety
+    check off without a word), the policy and scene files there, the logs writable; a one-line error naming the
+    flag otherwise (tests/test_flags.py tries 0, a negative value, NaN, a huge value and bad paths on every flag)."""
+    check_range(args, "threads", 1, os.cpu_count() or 1, "at most the cores")
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+    for c in args.cpus:
+        if c not in cpus:
+            raise SystemExit(f"error: --cpus {c}: not a CPU this process may run on ({cpus})")
+    for name in ("end_hold_s", "duration", "sim_duration", "pre_damping_s", "exit_damping_s", "limit_margin",
+                 "bad_crc_limit"):
+        check_range(args, name, 0)
+    check_range(args, "blend_s", 0, 60.0, "a minute")
+    check_range(args, "sim_band_release_s", -math.inf, why="negative: never")
+    for name in ("approach_s", "wait_timeout_s"):
+        check_range(args, name, 0, above=True)
+    check_range(args, "damping_kd", 0, 20.0, "the profiles' kd are 0.2-6.3", above=True)
+    check_range(args, "stale_ms", 0, 1000.0, "a bound of a second would not protect the robot", above=True)
+    check_range(args, "max_tilt_deg", 0, 180.0, above=True)
+    check_range(args, "rt_priority", 0, 99, "SCHED_FIFO priorities are 1-99; 0 = leave the scheduler alone")
+    for name in ("ckpt", "onnx", "scene"):
+        p = getattr(args, name)
+        if p is not None and not Path(p).is_file():
+            raise SystemExit(f"error: --{name} {p}: {'is a folder, not a file' if Path(p).is_dir() else 'no such file'}")
+    if args.motion and not expand_library(args.motion):
+        raise SystemExit(f"error: --motion {' '.join(args.motion)}: no .npz clip there")
+    for name in ("log", "sim_log"):
+        if getattr(args, name) is not None:
+            check_output(getattr(args, name), name.replace("_", " "), f"--{name.replace('_', '-')}")
 
 
 def save_npz(path: str, arrays: dict):
@@ -1445,6 +1490,7 @@ def summarize(ctl: Controller, periods: list[float], overruns: int, ticks: int) 
 def main(args: Args, robot=None) -> dict:
     """Run the control loop; returns the timing summary (also printed). `robot` (tests) replaces the ROS robot:
     an object with read() -> state dict or None and write(cmd)."""
+    validate(args)
     if args.cpus:
         os.sched_setaffinity(0, set(args.cpus))
     model = mujoco.MjModel.from_xml_path(args.scene)
@@ -1454,8 +1500,6 @@ def main(args: Args, robot=None) -> dict:
     if not clips:
         raise SystemExit("error: --motion matched no clip")
     policy = Policy(args, model)
-    if args.log:  # before the robot moves: a log that cannot be written fails now, not at exit
-        check_output(args.log, "log")
     player = ReferencePlayer(clips, loop=args.loop, blend_s=args.blend_s, end=args.end,
                              wrist_zero=args.wrist_ref == "zero", q_nom=policy.meta["default_joint_pos"])
     ctl = Controller(args, policy, player, model.jnt_range[1:].copy())
@@ -1596,6 +1640,7 @@ if __name__ == "__main__":
     torch.set_num_interop_threads(1)
     args = tyro.cli(Args)
     if args.sim_robot_node:
+        validate(args)
         anchor = None
         if args.motion:
             m = mujoco.MjModel.from_xml_path(args.scene)

@@ -250,7 +250,7 @@ def resolve_library(path: str) -> list[Path]:
     else:
         files = sorted(Path(f) for f in glob.glob(path, recursive=True) if f.endswith(".npz"))
     if not files:
-        raise EvalError(f"{path}: no motion clips found")
+        raise EvalError(f"--motions {path}: no motion clips found")
     return files
 
 
@@ -2090,11 +2090,61 @@ def write_clip_curves(acc, run: Path, cfg: dict, per_iteration: int, out: Path, 
     return path
 
 
-def main(args: Args) -> dict:
-    t_start = time.time()
+def check_range(args, name: str, lo: float, hi: float = math.inf, why: str = ""):
+    """EvalError naming --name unless lo <= its value <= hi (NaN and infinity never pass)."""
+    v = getattr(args, name)
+    if (isinstance(v, float) and not math.isfinite(v)) or not lo <= v <= hi:
+        bound = f">= {lo}" + (f" and <= {hi}" if hi < math.inf else "")
+        raise EvalError(f"--{name.replace('_', '-')} {v}: must be {bound}" + (f" ({why})" if why else ""))
+
+
+def check_writable(path: Path, flag: str):
+    """EvalError unless a file can be created in the folder `path` (existing or to be made): a probe file in its
+    nearest existing ancestor, before any work."""
+    import tempfile
+    base = Path(path).absolute()
+    while not base.exists():
+        base = base.parent
+    try:
+        if not base.is_dir():
+            raise NotADirectoryError(f"{base} is not a folder")
+        fd, probe = tempfile.mkstemp(prefix=".yahmp-probe-", dir=base)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise EvalError(f"{flag} {path}: cannot write the output folder ({e.strerror or e})") from None
+
+
+def check_numbers(args: Args):
+    """Every numeric flag in its range, and --video-size (EvalError naming the flag)."""
+    for name in ("max_seconds", "windows", "box_points", "seed"):
+        check_range(args, name, 0)
+    check_range(args, "video_fps", 1, 50, "the rollout is 50 Hz")
+    check_range(args, "num_procs", 0, os.cpu_count() or 1, "0 = all cores; more only slow it down")
+    check_range(args, "max_worlds", 1)
+    for name in ("njmax", "nconmax"):
+        check_range(args, name, 1, 4096, "a G1 world needs about 30 contacts and 150 rows")
+    size = args.video_size.lower().split("x")
+    if len(size) != 2 or not all(x.isdigit() for x in size) or not (16 <= int(size[0]) <= 1280 and
+                                                                     16 <= int(size[1]) <= 720):
+        raise EvalError(f"--video-size {args.video_size!r}: must be WIDTHxHEIGHT, from 16x16 to 1280x720 (the "
+                        "scene's offscreen buffer)")
+
+
+def validate(args: Args) -> tuple[list, list[str], str]:
+    """The command line checked before any policy or clip is read: numbers in range (check_numbers), the policies,
+    names and --wrist-ref agree, input files exist, --out is free (or --overwrite) and writable; an EvalError naming
+    the flag otherwise (tests/test_flags.py tries 0, a negative value, NaN, a huge value and bad paths on every
+    flag). Returns (policies as (kind, path), their names, the simulator)."""
+    check_numbers(args)
+    out = Path(args.out)
     if args.curves:
-        print(f"[eval] wrote {write_curves(args.curves, Path(args.out))}")
-        return {}
+        if not Path(args.curves).is_dir():
+            raise EvalError(f"--curves {args.curves}: not a folder (a training run directory)")
+        if out.exists() and not out.is_dir():
+            raise EvalError(f"--out {out}: is a file; --curves writes into a folder")
+        check_writable(out, "--out")
+        return [], [], ""
     policies = [("ckpt", p) for p in args.ckpt] + [("onnx", p) for p in args.onnx] + [("twist2", p) for p in args.twist2]
     wrist = [v.strip() for v in args.wrist_ref.split(",")]
     if len(policies) == 1 and len(wrist) > 1:  # one policy under several --wrist-ref values: one row each
@@ -2104,9 +2154,9 @@ def main(args: Args) -> dict:
         raise EvalError("give at least one --ckpt, --onnx or --twist2")
     if args.trace_joint not in JOINT_NAMES:
         raise EvalError(f"--trace-joint {args.trace_joint!r} is not a joint of the G1 (FORMATS.md \"Model\")")
-    for _, p in policies:
+    for k, p in policies:
         if not Path(p).is_file():
-            raise EvalError(f"{p}: no such file")
+            raise EvalError(f"--{k} {p}: {'is a folder, not a file' if Path(p).is_dir() else 'no such file'}")
     names = [s.strip() for s in args.names.split(",")] if args.names else [Path(p).stem for _, p in policies]
     if not args.names and len(set(policies)) == 1 < len(policies):
         names = [f"{names[0]}-wrists-{w}" for w in wrist]
@@ -2115,6 +2165,24 @@ def main(args: Args) -> dict:
     sim = args.sim or ("warp" if torch.cuda.is_available() else "mujoco")
     if args.twist2 and sim != "mujoco":
         raise EvalError(f"--twist2 runs with --sim mujoco only (got --sim {sim}{'' if args.sim else ', the default on a GPU'})")
+    model = Path(args.model)
+    if not (model.is_file() or (not model.is_absolute() and (ROOT / model).is_file())):
+        raise EvalError(f"--model {args.model}: no such file (relative paths are from {ROOT})")
+    if args.categories and not Path(args.categories).is_file():
+        raise EvalError(f"--categories {args.categories}: no such file")
+    resolve_library(args.motions)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:
+        raise EvalError(f"{out} exists; pass --overwrite to replace it")
+    check_writable(out.absolute().parent if out.exists() else out, "--out")  # (the results are staged beside it)
+    return policies, names, sim
+
+
+def main(args: Args) -> dict:
+    t_start = time.time()
+    policies, names, sim = validate(args)
+    if args.curves:
+        print(f"[eval] wrote {write_curves(args.curves, Path(args.out))}")
+        return {}
     m = load_model(args.model)
     for k, p in policies:  # fail early on a bad checkpoint / ONNX file
         load_policy(k, p)
@@ -2128,8 +2196,6 @@ def main(args: Args) -> dict:
     units = make_units(files, args.max_seconds, args.windows)
     cats = read_categories(args.categories)
     out = Path(args.out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:
-        raise EvalError(f"{out} exists; pass --overwrite to replace it")
     final, out = out, open_staging(out)  # everything is written into `out`, renamed to `final` at the end
     keep = set(args.video) | {args.trace_clip or units[0][0]}
     print(f"[eval] {len(policies)} policies x {len(units)} clips, sim={sim}, wrist_ref={args.wrist_ref}")

@@ -631,7 +631,7 @@ def check_writable(out: Path):
         os.close(fd)
         os.unlink(probe)
     except OSError as e:
-        raise ClipError(out, f"cannot write the output folder ({e.strerror or e})") from None
+        raise ClipError(f"--out {out}", f"cannot write the output folder ({e.strerror or e})") from None
 
 
 def find_sources(paths, exclude: Optional[Path] = None) -> list[tuple[Path, Path]]:
@@ -1662,6 +1662,68 @@ class Render:
     """shadows and floor reflection (--no-shadows is ~4x faster with the CPU software renderer)"""
 
 
+def check_range(cmd, name: str, lo: float, hi: float = float("inf"), why: str = "", above: bool = False):
+    """ClipError naming --name unless lo <= its value <= hi (lo < value with `above`; NaN and infinity never pass;
+    None, an optional flag left unset, passes)."""
+    v = getattr(cmd, name)
+    finite = not isinstance(v, float) or np.isfinite(v)
+    if v is not None and not (finite and (lo < v if above else lo <= v) and v <= hi):
+        bound = f"{'>' if above else '>='} {lo:g}" + (f" and <= {hi:g}" if hi < float("inf") else "")
+        raise ClipError(f"--{name.replace('_', '-')} {v}", f"must be {bound}" + (f" ({why})" if why else ""))
+
+
+def check_inputs(cmd):
+    """ClipError unless the subcommand's inputs are there: source files of a known type (convert, info), a library
+    with a clip (split), a file (view, render). What is in them is checked as they are read."""
+    if isinstance(cmd, (Convert, Info)):
+        paths = cmd.src if isinstance(cmd, Convert) else cmd.path
+        sources = find_sources(paths)
+        if not sources:
+            raise ClipError(" ".join(map(str, paths)), "no source file (.pkl, .csv, .npz) given or found")
+        for src, _ in sources:
+            if src.suffix.lower() not in SOURCE_SUFFIXES:
+                raise ClipError(src, f"unknown file type '{src.suffix}' (expected .pkl, .csv or .npz)")
+    elif isinstance(cmd, Split) and len(clips := resolve_library(cmd.path)) < 2:
+        raise ClipError(cmd.path, f"a split needs at least 2 clips, the library has {len(clips)}")
+    elif isinstance(cmd, (View, Render)) and not Path(cmd.clip).is_file():
+        raise ClipError(cmd.clip, "is a folder, not a clip" if Path(cmd.clip).is_dir() else "no such file")
+
+
+def validate(cmd) -> None:
+    """A subcommand's numbers in range, its inputs there (check_inputs) and its output place writable, before any
+    work; a ClipError naming the flag (or the file) otherwise (tests/test_flags.py tries 0, a negative value, NaN,
+    a huge value and bad paths on every flag)."""
+    if hasattr(cmd, "fps"):
+        check_range(cmd, "fps", 0, 1000.0, "frames per second of a CSV source", above=True)
+    if isinstance(cmd, Convert):
+        check_range(cmd, "trim_window", 0)
+        check_range(cmd, "workers", 1, os.cpu_count() or 1, "at most the cores")
+    elif isinstance(cmd, Info):
+        for name in ("limit_tol", "floor_tol"):
+            check_range(cmd, name, 0)
+    elif isinstance(cmd, Split):
+        check_range(cmd, "test_fraction", 0, 1, "at least one clip in each list", above=True)
+        if cmd.test_fraction == 1:
+            raise ClipError(f"--test-fraction {cmd.test_fraction}", "must be < 1 (at least one clip in each list)")
+        check_range(cmd, "seed", 0)
+    elif isinstance(cmd, View):
+        check_range(cmd, "speed", 0, above=True)
+    elif isinstance(cmd, Render):
+        check_range(cmd, "width", 1, 1280, "the scene's offscreen buffer")
+        check_range(cmd, "height", 1, 720, "the scene's offscreen buffer")
+        check_range(cmd, "video_fps", 0, FPS, "the clip's 50 Hz frames, or every n-th", above=True)
+        for name in ("seconds", "distance"):
+            check_range(cmd, name, 0, above=True)
+        check_range(cmd, "azimuth", -360.0, 360.0)
+        check_range(cmd, "elevation", -90.0, 90.0)
+        if Path(cmd.out).is_dir():
+            raise ClipError(f"--out {cmd.out}", "is a folder; the video takes a file name")
+        check_writable(Path(cmd.out).parent)
+    check_inputs(cmd)
+    if isinstance(cmd, (Convert, Synth)) or (isinstance(cmd, Split) and cmd.out is not None):
+        check_writable(cmd.out)
+
+
 def run_command(cmd) -> int:
     if isinstance(cmd, Convert):
         convert(cmd.src, cmd.out, cmd.fps, cmd.isaac_order, cmd.trim_glitches, cmd.trim_window, cmd.workers,
@@ -1680,14 +1742,17 @@ def run_command(cmd) -> int:
     return 0
 
 
+COMMANDS = {"convert": Convert, "info": Info, "split": Split, "synth": Synth, "view": View, "render": Render}
+
+
 def main(argv=None) -> int:
-    commands = {"convert": Convert, "info": Info, "split": Split, "synth": Synth, "view": View, "render": Render}
     argv = sys.argv[1:] if argv is None else list(argv)
     if "" in argv:  # Path("") is the current folder: `convert "$UNSET"` would convert it without a word
         print(f"error: argument {argv.index('') + 1} is an empty path (an unset shell variable?)", file=sys.stderr)
         return 2
-    cmd = tyro.extras.subcommand_cli_from_dict(commands, args=argv, description=__doc__)
+    cmd = tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv, description=__doc__)
     try:
+        validate(cmd)
         return run_command(cmd)
     except ClipError as e:
         print(f"error: {e.path}: {e.problem}", file=sys.stderr)

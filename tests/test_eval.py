@@ -248,7 +248,7 @@ def test_main_end_to_end_and_refusals(model, tmp_path):
         E.TorchPolicy(str(bad))
     np.savez(clips / "c.npz", fps=np.float64(30.0))
     with pytest.raises(E.EvalError, match="missing keys"):
-        E.main(E.Args(ckpt=[str(ck1)], motions=str(clips), sim="mujoco", out=str(out), num_procs=1))
+        E.main(E.Args(ckpt=[str(ck1)], motions=str(clips), sim="mujoco", out=str(tmp_path / "out2"), num_procs=1))
 
 
 def test_one_policy_several_wrist_refs_and_parse_time_choices(model, tmp_path, capsys):

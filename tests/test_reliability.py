@@ -311,7 +311,7 @@ def deploy_args(ckpt, clip, **kw):
 
 def test_deploy_log_unwritable_fails_before_the_robot_moves(clip_dir, tmp_path):
     robot = FakeRosRobot(clip_dir / "a.npz")
-    with pytest.raises(SystemExit, match=f"error: {UNWRITABLE}/run.npz: cannot write the log"):
+    with pytest.raises(SystemExit, match=f"error: --log {UNWRITABLE}/run.npz: cannot write the log"):
         D.main(deploy_args(make_checkpoint(tmp_path / "r.pt"), clip_dir / "a.npz", log=f"{UNWRITABLE}/run.npz"),
                robot=robot)
     robot.close()
