@@ -307,3 +307,19 @@ def test_video_size_and_nan_specs(tmp_path):
     for spec in ("0:0.0,nan", "0:-1,0.5", "0:0.0,1e30", "nan:0.0,0.5"):
         with pytest.raises(SystemExit, match="--hand-force-stages"):
             P.validate(P.Args(motions=CLIP, hand_force=True, hand_force_stages=spec))
+
+
+def test_accepted_extremes_train(tmp_path, capsys):
+    """The trainer's accepted extremes in two small real runs (CPU, 4 envs, 3 iterations): every zero and
+    no-ceiling value at once trains to its end and writes its checkpoint; huge loss weights overflow the loss, and the
+    run stops with the one-line divergence error (no traceback, no checkpoint of a diverged state)."""
+    import yahmp_ppo as P
+    base = dict(sim="mujoco", device="cpu", motions=CLIP, num_envs=4, num_steps=8, num_minibatches=2, update_epochs=1,
+                history=0, iterations=3)
+    P.main(P.Args(**base, run_dir=str(tmp_path / "zeros"), gamma=0.0, gae_lambda=0.0, vf_coef=0.0, ent_coef=0.0,
+                  lr_min=0.0, clip_coef=1e30, max_grad_norm=1e30, lr_max=1e30, desired_kl=1e30, max_episode_s=0.02,
+                  save_every=10**30, log_every=10**30))
+    assert P.read_checkpoint(str(tmp_path / "zeros" / "checkpoint.pt"))["iteration"] == 3
+    with pytest.raises(SystemExit, match=r"^error: the run diverged and stopped: .*; no checkpoint was written$"):
+        P.main(P.Args(**base, run_dir=str(tmp_path / "huge"), vf_coef=1e30, ent_coef=1e30))
+    assert "Traceback" not in capsys.readouterr().out

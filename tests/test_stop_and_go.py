@@ -7,6 +7,7 @@ takes a run directory (a fresh run where it holds no checkpoint: the requeue of 
 and both teacher-student stages; a non-finite loss is skipped and counted, a persistent one stops the run with the
 last good checkpoint. 70 s on the idle 2-core machine (4 min when it is loaded; most of it the subprocesses'
 start-up); YAHMP_SLOW=1 sends each signal 3 times (2 more minutes)."""
+import dataclasses
 import os
 import random
 import re
@@ -330,6 +331,67 @@ def test_a_checkpoint_without_reason_and_wall_time_still_resumes(tmp_path):
     P.main(P.Args(iterations=2, resume=str(run), **base))
     ck = load(run / "checkpoint.pt")
     assert (ck["iteration"], ck["reason"]) == (2, "end") and ck["wall_time_s"] > 0
+
+
+def _other_value(cls, name: str):
+    """A value of the field `name` other than its default (what a command line would set)."""
+    import typing
+    hint = typing.get_type_hints(cls)[name]
+    default = getattr(cls, name)
+    if typing.get_origin(hint) is typing.Union:
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))
+    if typing.get_origin(hint) is typing.Literal:
+        return next(v for v in typing.get_args(hint) if v != default)
+    if typing.get_origin(hint) is tuple:
+        return (7,)
+    if hint is bool:
+        return not default
+    if hint in (int, float):
+        return hint(2 * (default or 1) + 1)
+    assert hint is str, (name, hint)
+    return (default or "x") + "-other"
+
+
+@pytest.mark.parametrize("mod", [P, TS], ids=["ppo", "teacher_student"])
+def test_a_resume_uses_refuses_or_names_every_flag(mod, tmp_path, capsys):
+    """README "Stopping and resuming", the rule for every flag (all fields, so a new one is covered): a flag of
+    RESUME_USES (where and how the run goes, how often it saves and logs) and a given --iterations are the command
+    line's; any other flag given with another value than the checkpoint's is refused in one line naming it and the
+    checkpoint's value; one left at its default where the checkpoint's differs is the checkpoint's and is named in
+    one line, "kept from the checkpoint: ..."; the same command line again (the requeue) says nothing."""
+    extra = {"stage": "teacher"} if mod is TS else {}
+    config = mod.Args(motions=CLIP, num_envs=4, seed=3, learning_rate=5e-4, iterations=5, save_every=7, **extra)
+    meta = mod.checkpoint_meta(config) if mod is P else TS.teacher_meta(config)
+    ck = tmp_path / "run" / ("teacher" if mod is TS else "") / "checkpoint.pt"
+    ck.parent.mkdir(parents=True)
+    torch.save({"format": "yahmp-1" if mod is P else TS.TEACHER_FORMAT, "iteration": 1, "env_steps": 32,
+                "config": dataclasses.asdict(config), "meta": meta}, ck)
+
+    def resume(**given):
+        args = mod.Args(resume=str(ck), **given)
+        mod.resume_config(args)
+        return args, capsys.readouterr().out
+    args, out = resume()
+    assert (args.motions, args.num_envs, args.seed, args.learning_rate, args.iterations) == (CLIP, 4, 3, 5e-4, 5)
+    assert args.save_every == mod.Args.save_every  # the command line's (its default)
+    kept = out.strip().splitlines()[-1]
+    assert kept.startswith("kept from the checkpoint: ") and f"--motions {CLIP}" in kept and "--num-envs 4" in kept \
+        and "--iterations 5" in kept and "--save-every" not in kept, kept
+    args, out = resume(motions=CLIP, num_envs=4, seed=3, learning_rate=5e-4, iterations=5, **extra)  # the requeue
+    assert "kept from the checkpoint" not in out
+    args, _ = resume(iterations=9, save_every=2, device="cpu", sim="mujoco")
+    assert (args.iterations, args.save_every, args.device, args.sim, args.num_envs) == (9, 2, "cpu", "mujoco", 4)
+    for f in dataclasses.fields(mod.Args):
+        if f.name in mod.RESUME_USES or f.name == "iterations":
+            continue
+        value = _other_value(mod.Args, f.name)
+        if value == getattr(config, f.name):  # (the checkpoint's own value: nothing to refuse)
+            continue
+        with pytest.raises(SystemExit) as e:
+            resume(**{f.name: value})
+        msg = str(e.value)
+        assert "\n" not in msg and msg.startswith(f"error: {ck}: --{f.name.replace('_', '-')} {value} differs from "
+                                                  f"the checkpoint's {getattr(config, f.name)}; a resumed run keeps"), msg
 
 
 # ------------------------------------------------------------------------------------------------ non-finite steps
