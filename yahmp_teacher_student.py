@@ -2498,17 +2498,18 @@ def behaviour_statistics(actor, critic, rollout: Batch, buf: dict, critic_obs, a
 class StopSignals:
     """SIGINT (Ctrl-C) and SIGTERM (what a cluster sends before it kills a job) end a training run cleanly, within
     `with StopSignals() as stop:` (the script's entry point; main() called from Python keeps Python's handlers).
-    Outside the training loop (start-up, env build) a signal ends the process at once: nothing is lost. In the loop
-    the first one is noted: the loop finishes the current iteration and stops there (RunGuard), so the checkpoint it
-    writes is at an iteration boundary, as a periodic save's. A second one ends the process at once without saving:
+    Outside the training loop (start-up, env build; all of --benchmark and --export-onnx) a signal ends the process
+    at once, saying so (`outside`): nothing is lost. In the loop the first one is noted: the loop finishes the
+    current iteration and stops there (RunGuard), so the checkpoint it writes is at an iteration boundary, as a
+    periodic save's. A second one ends the process at once without saving:
     checkpoint.pt stays the previous one (the write is atomic; the temporary file it leaves is removed at the next
     start). Exit status 128 + the signal (130, 143). A repeat within REPEAT_S of the first is the same request sent
     twice (a cluster signals every process of a job, and torchrun forwards the signal to its workers again)."""
 
     REPEAT_S = 2.0
 
-    def __init__(self):
-        self.signum, self.in_loop, self.t_first, self.previous = None, False, 0.0, {}
+    def __init__(self, outside: str = "stopped before the training loop (nothing to save)"):
+        self.signum, self.in_loop, self.t_first, self.previous, self.outside = None, False, 0.0, {}, outside
         self.verbose = os.environ.get("RANK", "0") == "0"  # one rank speaks
 
     def __enter__(self):
@@ -2537,7 +2538,7 @@ class StopSignals:
             self.say(f"{name} again within {self.REPEAT_S:.0f} s: taken as the same request (again later: stop now)")
         else:
             self.say(f"{name}: stopped now, without saving (the last checkpoint.pt is kept)" if self.in_loop else
-                     f"{name}: stopped before the training loop (nothing to save)")
+                     f"{name}: {self.outside}")
             os._exit(128 + signum)
 
 
@@ -2746,7 +2747,28 @@ def check_range(args, name: str, lo: float, hi: float = math.inf, why: str = "",
             raise SystemExit(f"error: --{name.replace('_', '-')} {v}: must be {bound}" + (f" ({why})" if why else ""))
 
 
+BENCHMARK_IGNORES = ("iterations", "save_every", "log_every", "resume", "run_dir", "overwrite")  # not read by --benchmark
 MAX_ENVS = 2**20  # more simulated robots than any GPU holds (8,192 use a few GiB)
+
+
+def check_mode_flags(args):
+    """A flag the mode of this command line does not read is refused in one line, rather than dropped: with
+    --export-onnx every training flag, with --benchmark BENCHMARK_IGNORES (it runs its own iterations and writes no
+    checkpoint), and a --benchmark-* flag without --benchmark. (Flags at their defaults are not looked at.)"""
+    given = [f.name for f in dataclasses.fields(args) if getattr(args, f.name) != f.default and f.name != "device"]
+    if args.export_onnx:
+        unused = [k for k in given if k not in ("export_onnx", "overwrite", "sim")]
+        why = "--export-onnx writes the checkpoint's ONNX file and exits"
+    elif args.benchmark:
+        unused = [k for k in given if k in BENCHMARK_IGNORES]
+        why = "--benchmark times 2 + 2 x --benchmark-iterations iterations from a fresh start and writes no checkpoint"
+    else:
+        unused = [k for k in given if k.startswith("benchmark_")]
+        why = "it is a setting of --benchmark"
+    if unused:
+        v = getattr(args, unused[0])
+        v = " ".join(map(str, v)) if isinstance(v, tuple) else v
+        raise SystemExit(f"error: --{unused[0].replace('_', '-')} {v}: not used ({why}); drop it")
 
 
 def validate(args: Args):
@@ -2781,6 +2803,7 @@ def validate(args: Args):
     for name in ("learning_rate", "student_learning_rate"):
         check_range(args, name, args.lr_min, args.lr_max, "within --lr-min and --lr-max, the adaptive rule's floor "
                     "and ceiling")
+    check_mode_flags(args)
     if args.hand_force_stages is not None:
         if not args.hand_force:
             raise SystemExit("error: --hand-force-stages needs --hand-force")
@@ -3207,5 +3230,8 @@ def main(args: Args, stop: Optional[StopSignals] = None):
 
 if __name__ == "__main__":
     cli = tyro.cli(Args)
-    with StopSignals() if not (cli.benchmark or cli.export_onnx) else contextlib.nullcontext() as signals:
+    outside = ("--export-onnx stopped: its .onnx is written whole or not at all" if cli.export_onnx else
+               "--benchmark stopped: it writes no file" if cli.benchmark else
+               "stopped before the training loop (nothing to save)")
+    with StopSignals(outside) as signals:
         main(cli, signals)

@@ -143,6 +143,14 @@ BASE = {
 
 
 # ------------------------------------------------------------------------------------------------ the walk
+def mode_base(field: str, base: dict) -> dict:
+    """The base command line of a field's trials in the mode that reads it (the trainers refuse a flag their mode
+    does not: check_mode_flags): --export-onnx alone, a --benchmark-* flag with --benchmark."""
+    if field == "export_onnx":
+        return {}
+    return {**base, "benchmark": True} if field.startswith("benchmark_") else base
+
+
 def commands(mod) -> dict:
     """{subcommand: dataclass}: the script's COMMANDS, or {"": Args}."""
     if hasattr(mod, "COMMANDS"):
@@ -180,7 +188,9 @@ def argv_of(cls, values: dict) -> list[str]:
     pos, flags = [], []
     for name, v in values.items():
         vals = [str(x) for x in (v if isinstance(v, (list, tuple)) else [v])]
-        if "Positional" in str(hints[name]):
+        if isinstance(v, bool):  # a switch: --name / --no-name
+            flags.append(f"--{'' if v else 'no-'}{name.replace('_', '-')}")
+        elif "Positional" in str(hints[name]):
             pos += vals
         else:
             flags += [f"--{name.replace('_', '-')}", *vals]
@@ -268,7 +278,8 @@ def test_every_flag_refuses_a_bad_value_in_one_line(script, places, capsys):
                 raise AssertionError(f"{where}: a field of type {typ} the walk cannot classify: teach it here")
             for trial, value in trials.items():
                 tried += 1
-                how, out = attempt(mod, sub, cls, {**base, f.name: [value] if many else value}, capsys)
+                values = {**mode_base(f.name, base), f.name: [value] if many else value}
+                how, out = attempt(mod, sub, cls, values, capsys)
                 if how == "accepted" and trial not in meaning:
                     problems.append(f"{where} {value}: accepted; refuse it in validate(), or list what it means")
                 elif how != "accepted" and trial in meaning:

@@ -59,15 +59,17 @@ NOT_RUN = {  # README command (prefix) -> why it is neither run nor parsed here
 CHECKED = {"export FASTDDS_DEFAULT_PROFILES_FILE=$PWD/ros2/fastdds_interop.xml": ROOT / "ros2" / "fastdds_interop.xml"}
 # the tiny form of each script's commands (appended: the last value of a flag wins)
 TINY = {
-    "yahmp_ppo.py": ["--num-envs", "2", "--iterations", "1", "--num-steps", "2", "--num-minibatches", "1",
-                     "--update-epochs", "1", "--device", "cpu", "--benchmark-iterations", "1"],
+    "yahmp_ppo.py": ["--num-envs", "2", "--num-steps", "2", "--num-minibatches", "1", "--update-epochs", "1",
+                     "--device", "cpu"],
     "yahmp_eval.py": ["--max-seconds", "0.2", "--num-procs", "1"],
     "yahmp_deploy.py": ["--no-realtime", "--pre-damping-s", "0.1", "--approach-s", "0.2", "--duration", "0.4",
                         "--end-hold-s", "0.1", "--exit-damping-s", "0.1"],  # 0.4 s: an untrained policy falls later
     "yahmp_motions.py": [],
 }
 TINY["yahmp_teacher_student.py"] = list(TINY["yahmp_ppo.py"])
-TINY["yahmp_ppo.py"] += ["--benchmark-envs", "2"]  # a --benchmark sweep at 2 envs (yahmp_ppo.py's flag alone)
+# the trainers refuse a flag their mode does not read (check_mode_flags): --benchmark's own, or --iterations
+BENCHMARK_TINY = {"yahmp_ppo.py": ["--benchmark-iterations", "1", "--benchmark-envs", "2"],  # a sweep at 2 envs
+                  "yahmp_teacher_student.py": ["--benchmark-iterations", "1"]}
 RUN_DIRS = {"python yahmp_ppo.py": "runs/nominal",  # the checkpoints the later README commands name
             "python yahmp_ppo.py --no-residual --history 20": "runs/nores"}
 DROPPED = {"--viewer": "needs a display"}  # flags left out of the run, with the reason
@@ -261,10 +263,15 @@ def test_readme_commands_run(tmp_path):
         if script == "yahmp_motions.py" and args[0] == "convert":
             extra += ["--workers", "1"]  # no process pool for a few tiny clips
         if script in ("yahmp_ppo.py", "yahmp_teacher_student.py"):
-            if "--resume" in args:
-                extra[extra.index("--iterations") + 1] = "2"  # one more iteration (the total)
-            elif "--export-onnx" not in args and "--benchmark" not in args and "--run-dir" not in args:
-                extra += ["--run-dir", RUN_DIRS.get(cmd, f"runs/cmd{i}")]
+            if "--export-onnx" in args:
+                extra = []  # (it reads no other flag)
+            elif "--benchmark" in args:
+                extra += BENCHMARK_TINY[script]
+            elif "--resume" in args:
+                extra += ["--iterations", "2"]  # one more iteration (the total)
+            else:
+                extra += ["--iterations", "1"] + (["--run-dir", RUN_DIRS.get(cmd, f"runs/cmd{i}")]
+                                                  if "--run-dir" not in args else [])
         if script == "yahmp_eval.py" and "--out" not in args:
             extra += ["--out", f"runs/eval{i}"]
         if script == "yahmp_eval.py" and "--video" in args and "no_gl" in gl:

@@ -145,6 +145,26 @@ def slow_build(self, *a, **k):  # a long env build (a large library, a Warp comp
     build(self, *a, **k)
 M.TrackingEnv.__init__ = slow_build
 """
+FIRST_STEP = """step = M.TrackingEnv.step
+def first_step(self, *a, **k):  # the first env step of the first iteration says so, and takes a second
+    if not getattr(self, "_stepped", False):
+        self._stepped = True
+        print("first step", flush=True)
+        time.sleep(1.0)
+    return step(self, *a, **k)
+M.TrackingEnv.step = first_step
+"""
+SLOW_PERIODIC_WRITE = """def slow(path, payload):  # the first periodic checkpoint takes long to write (a slow disk)
+    if payload["reason"] != "periodic" or Path(path).with_name("writing").exists():
+        return save(path, payload)
+    def write(f):
+        M.torch.save(payload, f)
+        f.flush()
+        Path(path).with_name("writing").touch()
+        time.sleep(3)
+    M.replace_atomic(path, path.with_name(path.name + ".tmp"), write, "wb")
+M.save_checkpoint = slow
+"""
 
 
 def wrapper(tmp_path: Path, patch: str, module: str = "yahmp_ppo") -> Path:
@@ -242,6 +262,71 @@ def test_a_signal_before_the_training_loop_exits_at_once(tmp_path):
     rc, out = r.finish(timeout=60)
     assert rc == 143 and time.monotonic() - t < 10 and "Traceback" not in out, out
     assert out.splitlines()[-1] == "SIGTERM: stopped before the training loop (nothing to save)"
+    assert not (tmp_path / "run").exists()  # (the run folder is made once the env is built)
+
+
+def test_a_signal_in_the_first_iteration_writes_its_checkpoint(tmp_path):
+    """SIGINT during the first env step: the first iteration is finished and its checkpoint written (whole, reason
+    "signal"), and the run says where it is."""
+    run = tmp_path / "run"
+    r = Run([wrapper(tmp_path, FIRST_STEP), *TINY, "--iterations", "50", "--run-dir", run], ROOT)
+    r.wait_for("first step")
+    r.send(signal.SIGINT)
+    rc, out = r.finish()
+    assert rc == 130 and "Traceback" not in out, out[-3000:]
+    ck = P.read_checkpoint(str(run / "checkpoint.pt"))
+    assert (ck["iteration"], ck["reason"], ck["env_steps"]) == (1, "signal", PER_ITERATION)
+    assert f"stopped by SIGINT after iteration 1 of 50: checkpoint {run}/checkpoint.pt (iteration 1)" in out
+
+
+def test_a_signal_while_a_checkpoint_is_written_lets_it_finish(tmp_path):
+    """SIGTERM while the periodic checkpoint of iteration 1 is being written (slowly): the write finishes (the signal
+    is only noted), the next iteration ends the run with its own checkpoint, whole; no temporary file is left."""
+    run = tmp_path / "run"
+    r = Run([wrapper(tmp_path, SLOW_PERIODIC_WRITE), *TINY, "--iterations", "50", "--save-every", "1", "--run-dir",
+             run], ROOT)
+    t_end = time.monotonic() + 300
+    while not (run / "writing").exists():
+        assert time.monotonic() < t_end and r.proc.poll() is None, "\n".join(r.lines[-30:])
+        time.sleep(0.05)
+    r.send(signal.SIGTERM)
+    rc, out = r.finish()
+    assert rc == 143 and "Traceback" not in out, out[-3000:]
+    ck = P.read_checkpoint(str(run / "checkpoint.pt"))
+    assert (ck["iteration"], ck["reason"]) == (2, "signal") and not list(run.glob("*.tmp"))
+    assert f"stopped by SIGTERM after iteration 2 of 50: checkpoint {run}/checkpoint.pt (iteration 2)" in out
+
+
+def test_a_signal_during_the_benchmark_writes_nothing_and_says_so(tmp_path):
+    out_dir = tmp_path / "bench"
+    r = Run([ROOT / "yahmp_ppo.py", "--benchmark", "--benchmark-iterations", "50", "--run-dir", out_dir,
+             *TINY], ROOT)
+    r.wait_for(r"benchmark iteration 1/")
+    r.send(signal.SIGINT)
+    rc, out = r.finish(timeout=60)
+    assert rc == 130 and "Traceback" not in out, out[-3000:]
+    assert out.splitlines()[-1] == "SIGINT: --benchmark stopped: benchmark.json and benchmark.md are written at its " \
+                                   "end (none written)"
+    assert not (out_dir / "benchmark.json").exists()
+
+
+@pytest.mark.parametrize("mod", [P, TS], ids=["ppo", "teacher_student"])
+def test_benchmark_and_export_refuse_the_flags_they_do_not_read(mod, tmp_path):
+    """A flag the mode of the command line does not read is refused in one line naming it: --iterations, --save-every,
+    --log-every and --resume with --benchmark (its own iterations, no checkpoint), any training flag with
+    --export-onnx, a --benchmark-* flag without --benchmark."""
+    ck = tmp_path / "ck.pt"
+    ck.write_bytes(b"x")
+    for kw, msg in [({"benchmark": True, "iterations": 5}, "--iterations 5: not used (--benchmark times"),
+                    ({"benchmark": True, "save_every": 9}, "--save-every 9: not used (--benchmark"),
+                    ({"benchmark": True, "log_every": 9}, "--log-every 9: not used (--benchmark"),
+                    ({"benchmark": True, "resume": str(ck)}, f"--resume {ck}: not used (--benchmark"),
+                    ({"export_onnx": str(ck), "num_envs": 4}, "--num-envs 4: not used (--export-onnx writes"),
+                    ({"benchmark_iterations": 3}, "--benchmark-iterations 3: not used (it is a setting of --benchmark)")]:
+        with pytest.raises(SystemExit, match="^error: " + re.escape(msg)):
+            mod.validate(mod.Args(**({} if "export_onnx" in kw else {"motions": CLIP}), **kw))
+    mod.validate(mod.Args(motions=CLIP, benchmark=True, benchmark_iterations=3, num_envs=4))
+    mod.validate(mod.Args(export_onnx=str(ck), overwrite=True))
 
 
 # ------------------------------------------------------------------------------------------------ resume a folder
