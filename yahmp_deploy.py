@@ -1422,7 +1422,8 @@ def validate(args: Args):
     for name in ("ckpt", "onnx", "scene"):
         p = getattr(args, name)
         if p is not None and not Path(p).is_file():
-            raise SystemExit(f"error: --{name} {p}: {'is a folder, not a file' if Path(p).is_dir() else 'no such file'}")
+            problem = "is a folder, not a file" if Path(p).is_dir() else "no such file"
+            raise SystemExit(f"error: --{name} {p}: {problem}")
     if args.motion and not expand_library(args.motion):
         raise SystemExit(f"error: --motion {' '.join(args.motion)}: no .npz clip there")
     for name in ("log", "sim_log"):

@@ -2973,7 +2973,7 @@ def main(args: Args, stop: Optional[StopSignals] = None):
 if __name__ == "__main__":
     cli = tyro.cli(Args)
     outside = ("--export-onnx stopped: its .onnx is written whole or not at all" if cli.export_onnx else
-               "--benchmark stopped: benchmark.json and benchmark.md are written at its end (none written)" if cli.benchmark else
-               "stopped before the training loop (nothing to save)")
+               "--benchmark stopped: benchmark.json and benchmark.md are written at its end (none written)"
+               if cli.benchmark else "stopped before the training loop (nothing to save)")
     with StopSignals(outside) as signals:
         main(cli, signals)

@@ -2747,7 +2747,7 @@ def check_range(args, name: str, lo: float, hi: float = math.inf, why: str = "",
             raise SystemExit(f"error: --{name.replace('_', '-')} {v}: must be {bound}" + (f" ({why})" if why else ""))
 
 
-BENCHMARK_IGNORES = ("iterations", "save_every", "log_every", "resume", "run_dir", "overwrite")  # not read by --benchmark
+BENCHMARK_IGNORES = ("iterations", "save_every", "log_every", "resume", "run_dir", "overwrite")  # unread by --benchmark
 MAX_ENVS = 2**20  # more simulated robots than any GPU holds (8,192 use a few GiB)
 
 

@@ -121,7 +121,7 @@ STRING_FIELDS = {  # str fields that are not paths -> why the walk leaves them t
     "names": "display names: their count is checked against the policies (test_eval)",
     "wrist_ref": "recorded/zero per policy: wrist_modes (test_eval)",
     "video": "clip names to render; an unknown one is reported and skipped",
-    "video_size": "WIDTHxHEIGHT: validate() refuses others (test_video_size_and_remote_specs)",
+    "video_size": "WIDTHxHEIGHT: validate() refuses others (test_video_size_and_nan_specs)",
     "trace_clip": "a clip name (the first valid clip when absent)",
     "trace_joint": "a joint name: validate() refuses others (test_eval)",
     "start": "remote buttons: parse_combo refuses unknown ones (test_deploy)",

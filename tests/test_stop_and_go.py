@@ -322,7 +322,7 @@ def test_benchmark_and_export_refuse_the_flags_they_do_not_read(mod, tmp_path):
                     ({"benchmark": True, "log_every": 9}, "--log-every 9: not used (--benchmark"),
                     ({"benchmark": True, "resume": str(ck)}, f"--resume {ck}: not used (--benchmark"),
                     ({"export_onnx": str(ck), "num_envs": 4}, "--num-envs 4: not used (--export-onnx writes"),
-                    ({"benchmark_iterations": 3}, "--benchmark-iterations 3: not used (it is a setting of --benchmark)")]:
+                    ({"benchmark_iterations": 3}, "--benchmark-iterations 3: not used (it is a setting of --benchm")]:
         with pytest.raises(SystemExit, match="^error: " + re.escape(msg)):
             mod.validate(mod.Args(**({} if "export_onnx" in kw else {"motions": CLIP}), **kw))
     mod.validate(mod.Args(motions=CLIP, benchmark=True, benchmark_iterations=3, num_envs=4))
@@ -475,8 +475,9 @@ def test_a_resume_uses_refuses_or_names_every_flag(mod, tmp_path, capsys):
         with pytest.raises(SystemExit) as e:
             resume(**{f.name: value})
         msg = str(e.value)
-        assert "\n" not in msg and msg.startswith(f"error: {ck}: --{f.name.replace('_', '-')} {value} differs from "
-                                                  f"the checkpoint's {getattr(config, f.name)}; a resumed run keeps"), msg
+        flag, theirs = f.name.replace("_", "-"), getattr(config, f.name)
+        assert "\n" not in msg and msg.startswith(f"error: {ck}: --{flag} {value} differs from the checkpoint's "
+                                                  f"{theirs}; a resumed run keeps"), msg
 
 
 # ------------------------------------------------------------------------------------------------ non-finite steps
