@@ -10,8 +10,8 @@ must end in one of three ways:
     means. An accepted value not listed fails (refuse it in validate(), or list it with its meaning), and so does a
     listed one that is refused (the list stays true). A field whose type the walk cannot classify fails until it is
     classified here (PATH_FIELDS, STRING_FIELDS).
-Never a traceback: any other exception fails. Parse and validate only (about 10 s on the idle 2-core machine);
-test_accepted_extremes_train runs the accepted extremes of the trainer in one small real run."""
+Never a traceback: any other exception fails. Parse and validate only (the walk: 12 s on the 2-core machine while
+others worked); test_accepted_extremes_train runs the trainer's accepted extremes in two small real runs (15 s)."""
 import dataclasses
 import typing
 from pathlib import Path
