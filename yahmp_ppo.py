@@ -26,6 +26,7 @@ import json
 import math
 import os
 import random
+import secrets
 import shlex
 import signal
 import tempfile
@@ -35,7 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
-import mujoco
+os.environ.setdefault("MUJOCO_GL", "egl" if os.path.exists("/dev/nvidia0") else "osmesa")  # offscreen video
+import mujoco  # noqa: E402
 import numpy as np
 import torch
 import torch.nn as nn
@@ -126,6 +128,22 @@ class Args:
     """constraint rows per world (hard limit): 28 contacts x 4 pyramid rows + joint limits, with margin"""
     log_every: int = 1
     """print the console line and write tensorboard scalars every this many iterations"""
+    track: bool = False
+    """CleanRL's --track: also log the tensorboard scalars (the same names, at the same steps: PPO iterations) and
+    the --capture-video videos to a Weights & Biases run named after the run directory, config = every flag (needs
+    wandb, in requirements.txt); WANDB_MODE=offline writes it under <run dir>/wandb for a later `wandb sync`; a
+    resumed run continues the same W&B run (its id: <run dir>/wandb.json); a W&B failure is a warning"""
+    wandb_project_name: str = "yahmp"
+    """--track: the W&B project"""
+    wandb_entity: Optional[str] = None
+    """--track: the W&B entity (user or team); default the account's own"""
+    capture_video: bool = False
+    """CleanRL's --capture-video: every --video-every iterations and at the last, a video of world 0 over the last
+    4 s of rollouts (the reference as a green ghost), to <run dir>/videos/iter_<n>.mp4, tensorboard and W&B;
+    offscreen rendering (MUJOCO_GL: EGL on a GPU machine, OSMesa on a CPU one); a rendering failure is one warning,
+    then no video"""
+    video_every: int = 500
+    """--capture-video: a video every this many iterations (>= 1), and at the last"""
 
     # ---- PPO (paper's PPO table) ----
     num_steps: int = 24
@@ -2257,6 +2275,208 @@ def behaviour_statistics(actor, critic, rollout: Batch, buf: dict, critic_obs, a
 
 
 # ======================================================================================================
+# WATCHING A RUN (CleanRL's --track and --capture-video): tensorboard and Weights & Biases, videos of world 0
+# ======================================================================================================
+WANDB_PIN = "wandb==0.31.0"  # the version tested (requirements.txt)
+VIDEO_S, VIDEO_STRIDE = 4.0, 2  # --capture-video: seconds of rollout per video; every 2nd control step (25 fps)
+
+
+def import_wandb():
+    """wandb, imported only with --track; where it is missing, a one-line error that says how to install it."""
+    try:
+        import wandb
+    except ImportError:
+        raise SystemExit(f"error: --track needs the wandb package: pip install {WANDB_PIN}") from None
+    return wandb
+
+
+def validate_watch(args):
+    """--track and --capture-video flags: a one-line error for a bad one (before any work); wandb is importable."""
+    if args.video_every < 1:
+        raise SystemExit(f"error: --video-every must be >= 1 (got {args.video_every})")
+    for flag, name in (("--wandb-project-name", args.wandb_project_name), ("--wandb-entity", args.wandb_entity)):
+        if name is not None and (not name.strip() or len(name) > 128 or any(c in name for c in "/\\#?%:")):
+            raise SystemExit(f"error: {flag} {name!r}: 1 to 128 characters, none of / \\ # ? % :")
+    if args.track:
+        import_wandb()
+
+
+class RunLog:
+    """A run's scalars and videos (main rank): tensorboard events in the run directory, as always (after a resume,
+    what a killed run logged past its checkpoint is hidden: purge_step), and with --track a W&B run: the same scalars
+    under the same names at the same steps (PPO iterations), config = every flag, name = the run directory's (a
+    teacher-student stage: group/stage). The W&B id and the last step logged to it are kept in <run dir>/wandb.json,
+    so a resumed run continues the same W&B run and logs no step twice (steps a killed run logged there past its
+    checkpoint keep their first values). A W&B failure (no network, a bad key) is one warning: the training and
+    tensorboard go on without it."""
+
+    def __init__(self, run_dir: Path, args, start_iter: int, group: Optional[str] = None):
+        from torch.utils.tensorboard import SummaryWriter
+        self.tb = SummaryWriter(str(run_dir), purge_step=start_iter + 1)  # hides what a killed run logged after it
+        self.tb.add_text("config", "\n".join(f"{k}: {v}" for k, v in dataclasses.asdict(args).items()))
+        self.wandb, self.state_path = None, run_dir / "wandb.json"
+        if args.track:
+            self._start_wandb(run_dir, args, group)
+
+    def _start_wandb(self, run_dir: Path, args, group: Optional[str]):
+        wandb = import_wandb()
+        self.state = json.loads(self.state_path.read_text()) if self.state_path.exists() else \
+            {"id": secrets.token_hex(4), "step": 0}  # a new run: a new id (not from the seeded RNGs)
+        self.logged_before = self.state["step"]  # this process logs only later steps
+        try:
+            self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, group=group,
+                                    name=run_dir.name if group is None else f"{group}/{run_dir.name}",
+                                    id=self.state["id"], resume="allow", config=dataclasses.asdict(args),
+                                    dir=str(run_dir))
+        except Exception as e:  # noqa: BLE001 - no network, no or a bad API key, a bad entity, ...
+            return self._fail(e)
+        write_atomic(self.state_path, json.dumps(self.state))
+        mode = f" (offline: `wandb sync {run_dir / 'wandb'}` uploads it)" if self.wandb.settings.mode == "offline" else ""
+        print(f"W&B run {self.state['id']}{mode}", flush=True)
+
+    def _fail(self, e: Exception):
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        print(f"warning: W&B (--track): {type(e).__name__}: {first}; the run goes on without W&B (tensorboard has "
+              f"every scalar)", flush=True)
+        self.wandb = None
+
+    def _to_wandb(self, data: dict, step: int):
+        if self.wandb is None or step <= self.logged_before:
+            return
+        try:
+            self.wandb.log(data, step=step)
+        except Exception as e:  # noqa: BLE001
+            return self._fail(e)
+        if step > self.state["step"]:
+            self.state["step"] = step
+            write_atomic(self.state_path, json.dumps(self.state))
+
+    def scalars(self, scalars: dict[str, float], step: int):
+        for k, v in scalars.items():
+            self.tb.add_scalar(k, v, step)
+        self._to_wandb(scalars, step)
+
+    def video(self, tag: str, path: Path, frames: list, fps: float, step: int):
+        """An MP4 on disk: to W&B as it is; to tensorboard (its image tab) as an animated GIF at half size (what
+        SummaryWriter.add_video writes, without its moviepy dependency)."""
+        import io
+        from PIL import Image
+        from tensorboard.compat.proto.summary_pb2 import Summary
+        gif, small = io.BytesIO(), [Image.fromarray(f[::2, ::2]) for f in frames]
+        small[0].save(gif, format="GIF", save_all=True, append_images=small[1:], duration=round(1000 / fps), loop=0)
+        image = Summary.Image(height=small[0].height, width=small[0].width, colorspace=3,
+                              encoded_image_string=gif.getvalue())
+        self.tb._get_file_writer().add_summary(Summary(value=[Summary.Value(tag=tag, image=image)]), step)
+        if self.wandb is not None:
+            self._to_wandb({tag: import_wandb().Video(str(path), format="mp4")}, step)
+
+    def close(self):
+        self.tb.close()
+        if self.wandb is not None:
+            with contextlib.suppress(Exception):
+                self.wandb.finish()
+
+
+def _offscreen_gl() -> None:
+    """mujoco picks its GL backend when first imported; if that happened without MUJOCO_GL (GLFW) on a machine
+    with no display, switch to EGL (GPU) or OSMesa (CPU) before the first context is made."""
+    try:
+        from mujoco.rendering.classic import gl_context as glc
+    except ImportError:
+        return
+    if "DISPLAY" not in os.environ and getattr(glc, "GLContext", None) is not None and glc.GLContext.__module__.startswith("mujoco.glfw"):
+        import importlib
+        backend = "egl" if os.path.exists("/dev/nvidia0") else "osmesa"
+        os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+        glc.GLContext = importlib.import_module(f"mujoco.{backend}").GLContext
+
+
+def render_frames(m: mujoco.MjModel, qpos: np.ndarray, ref_qpos: np.ndarray, width: int = 640, height: int = 480,
+                  stride: int = 2) -> list[np.ndarray]:
+    """RGB frames of the robot (qpos rows until the first NaN) with the reference drawn over it in translucent green."""
+    n = int(np.argmax(~np.isfinite(qpos).all(1))) if not np.isfinite(qpos).all() else len(qpos)
+    d, dr = mujoco.MjData(m), mujoco.MjData(m)
+    opt, pert = mujoco.MjvOption(), mujoco.MjvPerturb()
+    cam = mujoco.MjvCamera()
+    cam.type, cam.trackbodyid = mujoco.mjtCamera.mjCAMERA_TRACKING, 1
+    cam.distance, cam.azimuth, cam.elevation = 3.0, 150.0, -15.0
+    frames = []
+    _offscreen_gl()
+    with mujoco.Renderer(m, height, width) as renderer:
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
+            renderer.scene.flags[flag] = False  # software GL (OSMesa) is several times faster without them
+        for k in range(0, n, stride):
+            d.qpos[:] = qpos[k]; dr.qpos[:] = ref_qpos[min(k, len(ref_qpos) - 1)]
+            mujoco.mj_kinematics(m, d); mujoco.mj_kinematics(m, dr)
+            renderer.update_scene(d, cam, opt)
+            scn = renderer.scene; n0 = scn.ngeom
+            mujoco.mjv_addGeoms(m, dr, opt, pert, mujoco.mjtCatBit.mjCAT_DYNAMIC, scn)
+            for i in range(n0, scn.ngeom):
+                scn.geoms[i].rgba[:] = (0.1, 0.9, 0.2, 0.35)
+                scn.geoms[i].matid = -1
+            frames.append(renderer.render().copy())
+    return frames
+
+
+class VideoRecorder:
+    """--capture-video (main rank): world 0 of the rollout that runs anyway, never simulated a second time. After each
+    env step its qpos and (clip, frame) go into a ring of the last VIDEO_S seconds on the device (two small copies
+    from the rollout loop, outside the step's CUDA graphs; no host sync); every --video-every iterations and at the
+    run's last one the ring comes to the host once, the reference poses are read from the motion library and the
+    frames rendered offscreen with the reference as a ghost (render_frames: yahmp_eval.py's), to
+    <run dir>/videos/iter_<n>.mp4 and the RunLog. One small frame is rendered at start-up: where offscreen rendering
+    fails (no OpenGL), or a video fails later, one warning, then no video for the rest of the run."""
+
+    def __init__(self, env: "TrackingEnv", every: int, last: int, run_dir: Path):
+        self.env, self.every, self.last, self.dir = env, every, last, run_dir / "videos"
+        L = int(round(VIDEO_S / CONTROL_DT))
+        self.qpos = torch.zeros(L, env.qpos.shape[1], device=env.device)  # (L, 36) world 0, ring
+        self.clip_frame = torch.zeros(L, 2, dtype=torch.long, device=env.device)  # (L, 2) its reference frame
+        self.n, self.on = 0, True  # steps recorded
+        q0 = env.mjm.qpos0[None]
+        self._try(lambda: render_frames(env.mjm, q0, q0, 64, 48), "start-up")
+
+    def record(self):
+        """World 0's state after an env step into the ring."""
+        if self.on:
+            k = self.n % len(self.qpos)
+            self.qpos[k].copy_(self.env.qpos[0])
+            torch.stack([self.env.clip[0], self.env.frame[0]], out=self.clip_frame[k])
+            self.n += 1
+
+    def end_of_iteration(self, it_done: int, log: RunLog):
+        if self.on and self.n and (it_done % self.every == 0 or it_done == self.last):
+            self._try(lambda: self._write(it_done, log), f"iteration {it_done}")
+
+    def _write(self, it_done: int, log: RunLog):
+        import imageio.v2 as imageio
+        t0, L, lib = time.time(), len(self.qpos), self.env.lib
+        ring = torch.arange(self.n - min(self.n, L), self.n, device=self.qpos.device) % L  # oldest first
+        clip, frame = self.clip_frame[ring].unbind(-1)
+        c = lib.command[lib.clip_start[clip] + frame]  # (n, 71): joint_pos 0:29, pelvis pos 58:61, quat 61:65
+        ref = torch.cat([c[:, 58:61], torch.nn.functional.normalize(c[:, 61:65], dim=-1), c[:, 0:29]], -1)
+        frames = render_frames(self.env.mjm, self.qpos[ring].double().cpu().numpy(), ref.double().cpu().numpy(),
+                               stride=VIDEO_STRIDE)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        path, fps = self.dir / f"iter_{it_done}.mp4", 1.0 / (CONTROL_DT * VIDEO_STRIDE)
+        with imageio.get_writer(path, fps=fps, codec="libx264", quality=7, macro_block_size=8) as w:
+            for f in frames:
+                w.append_data(f)
+        log.video("video/world0", path, frames, fps, it_done)
+        print(f"video: {path} ({len(frames)} frames, {time.time() - t0:.1f} s)", flush=True)
+
+    def _try(self, fn, when: str):
+        try:
+            fn()
+        except Exception as e:  # noqa: BLE001 - no OpenGL, no ffmpeg, a full disk: the training goes on
+            self.on = False
+            gl = os.environ.get("MUJOCO_GL", "")
+            print(f"warning: --capture-video failed at {when} ({type(e).__name__}: {str(e).strip()[:200]}); no more "
+                  f"videos in this run (MUJOCO_GL={gl}: EGL needs a GPU driver, OSMesa the libosmesa6 package)",
+                  flush=True)
+
+
+# ======================================================================================================
 # STOP AND GO: signals, diverging runs, and what to run next (README "Stopping and resuming")
 # ======================================================================================================
 class StopSignals:
@@ -2390,9 +2610,10 @@ def resume_command(args, resume_dir: Path, world_size: int) -> str:
         words += ["--device", args.device]
     if args.sim != ("mujoco" if args.device == "cpu" else "warp"):
         words += ["--sim", args.sim]
-    for k in ("save_every", "log_every"):
-        if getattr(args, k) != getattr(Args, k):
-            words += [f"--{k.replace('_', '-')}", str(getattr(args, k))]
+    for k in ("save_every", "log_every", *WATCH_FLAGS):
+        v = getattr(args, k)
+        if v != getattr(Args, k):
+            words += [f"--{k.replace('_', '-')}"] + ([] if isinstance(v, bool) else [str(v)])
     return " ".join(shlex.quote(w) for w in words)
 
 
@@ -2425,6 +2646,7 @@ def hand_force_range(stages: list[tuple[int, float, float]], iteration: int) -> 
     return next((lo, hi) for s, lo, hi in reversed(stages) if iteration >= s)
 
 
+WATCH_FLAGS = ("track", "wandb_project_name", "wandb_entity", "capture_video", "video_every")  # from the command line
 DESIGN_FLAGS = ("ref_vel", "history", "residual", "actuation", "hand_force", "future")  # a resumed run keeps its own
 
 
@@ -2491,6 +2713,7 @@ def validate(args: Args):
         raise SystemExit("error: --num-envs, --num-steps and --num-minibatches must be positive")
     if args.save_every < 1 or args.log_every < 1:
         raise SystemExit("error: --save-every and --log-every must be >= 1")
+    validate_watch(args)
     if (args.num_envs * args.num_steps) % args.num_minibatches:
         raise SystemExit("error: num_envs x num_steps must be divisible by --num-minibatches")
 
@@ -2574,7 +2797,7 @@ def resume_config(args: Args) -> Optional[dict]:
     m = ckpt["meta"]
     if m["joint_names"] != JOINT_NAMES or m["physics_dt"] != PHYSICS_DT or m["control_dt"] != CONTROL_DT:
         raise SystemExit(f"error: {args.resume}: joint names or time steps differ from this model's")
-    keep = {"resume", "device", "sim", "run_dir", "overwrite", "save_every", "log_every", "benchmark"}
+    keep = {"resume", "device", "sim", "run_dir", "overwrite", "save_every", "log_every", "benchmark", *WATCH_FLAGS}
     saved = ckpt["config"]
     for k in DESIGN_FLAGS:  # a design flag on the command line must agree with the run's
         given, default = getattr(args, k), getattr(Args, k)
@@ -2650,11 +2873,7 @@ def train(args: Args, stop: Optional[StopSignals] = None):
     actor, critic, learner, start_iter, env_steps = make_agent(args, env, device, world_size, rank, ckpt)
     hf_stages = parse_hand_force_stages(args.hand_force_stages) if args.hand_force_stages else None
 
-    writer = None
-    if is_main:
-        from torch.utils.tensorboard import SummaryWriter
-        writer = SummaryWriter(str(run_dir), purge_step=start_iter + 1)  # hides what a killed run logged after it
-        writer.add_text("config", "\n".join(f"{k}: {v}" for k, v in dataclasses.asdict(args).items()))
+    writer = RunLog(run_dir, args, start_iter) if is_main else None  # tensorboard, and W&B with --track
 
     def save(iteration: int, reason: str):
         if not is_main:
@@ -2687,6 +2906,8 @@ def train(args: Args, stop: Optional[StopSignals] = None):
     if iterations == 0 and is_main:
         print(f"nothing to do: the run is at iteration {start_iter} of {args.iterations}")
     guard = RunGuard(stop, args.save_every, start_iter + iterations, start_iter if ckpt else None, device, world_size)
+    video = VideoRecorder(env, args.video_every, start_iter + iterations, run_dir) if is_main and args.capture_video \
+        else None  # --capture-video: world 0 of this rollout
 
     for iteration in range(start_iter, start_iter + iterations):
         if bench is not None:
@@ -2702,6 +2923,8 @@ def train(args: Args, stop: Optional[StopSignals] = None):
                     action = sample_action(obs)
                 buf["obs"][step], buf["critic_obs"][step], buf["actions"][step] = obs, critic_obs, action
                 obs, critic_obs, reward, terminated, truncated, terminal_critic = env.step(action)
+                if video is not None:
+                    video.record()
                 with timer("policy"):  # bootstrap time-outs with the value of the state at the time-out
                     reward = bootstrap(reward, terminal_critic, truncated)
                 buf["rewards"][step], buf["dones"][step] = reward, terminated | truncated
@@ -2744,14 +2967,15 @@ def train(args: Args, stop: Optional[StopSignals] = None):
             if hf_stages is not None:
                 scalars["charts/hand_force_frac_low"] = env.hf_frac_lo
                 scalars["charts/hand_force_frac_high"] = env.hf_frac_lo + env.hf_frac_span
-            for k, v in scalars.items():
-                writer.add_scalar(k, v, it_done)
+            writer.scalars(scalars, it_done)
             eta = (start_iter + iterations - it_done) * (sum(it_times[-10:]) / len(it_times[-10:]))
             print(console_line(it_done, start_iter + iterations, env_steps, sps, mean_ret, es, stats,
                                scalars["charts/action_std"], eta), flush=True)
         reason = guard.end_of_iteration(it_done, stats, (actor, critic))  # signals, divergence, periodic saves
         if is_main and reason is not None:
             save(it_done, reason)
+        if video is not None and not guard.stop:
+            video.end_of_iteration(it_done, writer)
         if guard.stop:
             break
 
