@@ -2644,6 +2644,7 @@ def render_frames(m: mujoco.MjModel, qpos: np.ndarray, ref_qpos: np.ndarray, wid
         for k in range(0, n, stride):
             d.qpos[:] = qpos[k]; dr.qpos[:] = ref_qpos[min(k, len(ref_qpos) - 1)]
             mujoco.mj_kinematics(m, d); mujoco.mj_kinematics(m, dr)
+            mujoco.mj_comPos(m, d)  # subtree_com: what the tracking camera follows (else it stays at the origin)
             renderer.update_scene(d, cam, opt)
             scn = renderer.scene; n0 = scn.ngeom
             mujoco.mjv_addGeoms(m, dr, opt, pert, mujoco.mjtCatBit.mjCAT_DYNAMIC, scn)

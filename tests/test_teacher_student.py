@@ -363,7 +363,8 @@ SHARED = ["TrackingEnv", "MujocoWorlds", "MotionLibrary", "AdaptiveSampler", "lo
           "export_onnx", "load_model", "actuation_profile", "obs_layout", "seed_everything", "rng_state",
           "set_rng_state", "ppo_loss", "physics_backend", "FutureEncoder", "future_commands", "parse_hand_force_stages",
           "hand_force_range", "StopSignals", "RunGuard", "resume_command", "resume_target",
-          "check_rank_split", "Batch", "GraphedCall", "rollout_policy", "console_line"]
+          "check_rank_split", "Batch", "GraphedCall", "rollout_policy", "console_line", "import_wandb",
+          "validate_watch", "RunLog", "render_frames", "_offscreen_gl", "VideoRecorder"]
 
 
 PPO_ONLY_FLAGS = {"benchmark_envs", "benchmark_compare"}  # the benchmark sweep is yahmp_ppo.py's (one process)
@@ -379,7 +380,8 @@ def test_copied_code_is_yahmp_ppo_verbatim():
             continue
         assert inspect.getsource(getattr(P, name)) == inspect.getsource(getattr(TS, name)), name
     for k in ["JOINT_NAMES", "TRACKED_BODIES", "EVAL_BODIES", "PHYSICS_DT", "DECIMATION", "PRIVILEGED_DIM",
-              "FUTURE_SPACING", "PER_CLIP_SCALARS", "NONFINITE_STOP"]:
+              "FUTURE_SPACING", "PER_CLIP_SCALARS", "NONFINITE_STOP", "WANDB_PIN", "VIDEO_S", "VIDEO_STRIDE",
+              "WATCH_FLAGS"]:
         assert getattr(P, k) == getattr(TS, k), k
     table = lambda mod: {k: (fn.__name__, w, s) for k, (fn, w, s) in mod.REWARDS.items()}  # noqa: E731
     assert table(P) == table(TS)
