@@ -159,7 +159,7 @@ class Args:
     4 s of rollouts (the reference as a green ghost), to <run dir>/videos/iter_<n>.mp4, tensorboard and W&B;
     offscreen rendering (MUJOCO_GL: EGL on a GPU machine, OSMesa on a CPU one); a rendering failure is one warning,
     then no video"""
-    video_every: int = 500
+    video_every: int = 1000
     """--capture-video: a video every this many iterations (>= 1), and at the last"""
 
     # ---- PPO (paper's PPO table) ----

@@ -55,6 +55,7 @@ NOT_RUN = {  # README command (prefix) -> why it is neither run nor parsed here
     "python3 -m venv --system-site-packages ~/yahmp-venv": "creates the robot laptop's virtual environment",
     ". ~/yahmp-venv/bin/activate": "activates the robot laptop's virtual environment",
     "pip install -r requirements.txt": "installs the requirements (.ci/run does it)",
+    "wandb sync ": "uploads an offline W&B run (needs the network and an account; tests/test_watch.py reads the files)",
 }
 CHECKED = {"export FASTDDS_DEFAULT_PROFILES_FILE=$PWD/ros2/fastdds_interop.xml": ROOT / "ros2" / "fastdds_interop.xml"}
 # the tiny form of each script's commands (appended: the last value of a flag wins)
@@ -242,6 +243,7 @@ def test_readme_commands_run(tmp_path):
     runs = sorted([x for x in cmds if x[1] == "run"], key=lambda x: order[x[2]])
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
     env["PYTHONWARNINGS"] = "ignore"
+    env["WANDB_MODE"] = "offline"  # --track writes its W&B run into the run directory (no network, no account)
     for i, (cmd, _, script) in enumerate(runs):
         words = command_words(cmd)
         args = words[words.index(script) + 1:]
