@@ -10,6 +10,7 @@ Reimplements the nominal training pipeline of the YAHMP paper and every design a
     python yahmp_ppo.py --benchmark                       # speed table (README "Performance")
     python yahmp_ppo.py --resume runs/X/checkpoint.pt     # continue a run exactly (or --resume runs/X)
     python yahmp_ppo.py --export-onnx runs/X/checkpoint.pt  # ONNX actor for deployment
+    python yahmp_ppo.py --track --capture-video           # also W&B and videos of world 0 (docs/watching.md)
 
 Ctrl-C or SIGTERM stop a run after its current iteration, with a checkpoint (README "Stopping and resuming").
 Sections follow the paper: observations (eqs. 1-3), actions (4-6), actuation profile (7-8), rewards (reward
@@ -2331,7 +2332,8 @@ class RunLog:
         except Exception as e:  # noqa: BLE001 - no network, no or a bad API key, a bad entity, ...
             return self._fail(e)
         write_atomic(self.state_path, json.dumps(self.state))
-        mode = f" (offline: `wandb sync {run_dir / 'wandb'}` uploads it)" if self.wandb.settings.mode == "offline" else ""
+        offline = self.wandb.settings.mode == "offline"
+        mode = f" (offline: `wandb sync {run_dir / 'wandb'}/offline-run-*` uploads it)" if offline else ""
         print(f"W&B run {self.state['id']}{mode}", flush=True)
 
     def _fail(self, e: Exception):

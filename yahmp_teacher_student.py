@@ -12,6 +12,7 @@ annealed from 0.1 to 0.07 over student training. Both stages run 20,000 iteratio
     python yahmp_teacher_student.py --stage student --teacher runs/X/teacher/checkpoint.pt   # -> runs/Y/student/
     python yahmp_teacher_student.py --stage both --num-envs 8 --iterations 5 --device cpu --motions DIR  # CPU smoke
     python yahmp_teacher_student.py --stage student --teacher T.pt --no-residual --history 20  # any design axis
+    python yahmp_teacher_student.py --track --capture-video  # W&B (one run per stage) and videos (docs/watching.md)
 
 Ctrl-C or SIGTERM stop either stage after its current iteration, with a checkpoint; --resume RUN_DIR continues
 the run where it stopped (README "Stopping and resuming").
@@ -2567,7 +2568,8 @@ class RunLog:
         except Exception as e:  # noqa: BLE001 - no network, no or a bad API key, a bad entity, ...
             return self._fail(e)
         write_atomic(self.state_path, json.dumps(self.state))
-        mode = f" (offline: `wandb sync {run_dir / 'wandb'}` uploads it)" if self.wandb.settings.mode == "offline" else ""
+        offline = self.wandb.settings.mode == "offline"
+        mode = f" (offline: `wandb sync {run_dir / 'wandb'}/offline-run-*` uploads it)" if offline else ""
         print(f"W&B run {self.state['id']}{mode}", flush=True)
 
     def _fail(self, e: Exception):

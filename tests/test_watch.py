@@ -142,7 +142,7 @@ def test_track_offline_and_resume_ppo(tmp_path, wandb_offline, capsys):
     assert list(run.glob("wandb/offline-run-*/files/media/videos/video/world0_2_*.mp4"))
     assert [e.step for e in acc.Images("video/world0")] == [2]  # tensorboard: an animated GIF
     out = capsys.readouterr().out
-    assert "warning" not in out and f"W&B run {state['id']} (offline: `wandb sync {run / 'wandb'}`" in out
+    assert "warning" not in out and f"W&B run {state['id']} (offline: `wandb sync {run / 'wandb'}/offline-run-*`" in out
 
     P.main(tiny(P, None, resume=str(run), iterations=3, track=True,
                 capture_video=True, video_every=2))
@@ -252,3 +252,46 @@ def test_rendering_code_is_yahmp_eval_s():
     import inspect
     for name in ("render_frames", "_offscreen_gl"):
         assert inspect.getsource(getattr(P, name)) == inspect.getsource(getattr(E, name)), name
+
+
+def test_recorder_copies_world_0_of_the_rollout(tmp_path, monkeypatch):
+    """The ring holds world 0's qpos and (clip, frame) after each env step; a video takes the last VIDEO_S seconds,
+    oldest first, with the reference qpos of those frames (the motion library's pelvis pose and joints)."""
+    import torch
+    monkeypatch.setattr(P, "VIDEO_S", 3 * P.CONTROL_DT)  # a ring of 3 steps
+    env = P.TrackingEnv(P.Args(sim="mujoco", device="cpu", num_envs=4))
+    rec = P.VideoRecorder(env, every=1, last=5, run_dir=tmp_path)
+    seen = []
+    for _ in range(5):
+        env.step(0.1 * torch.randn(4, 29))
+        rec.record()
+        seen.append((env.qpos[0].clone(), int(env.clip[0]), int(env.frame[0])))
+    drawn = {}
+
+    def fake_render(m, qpos, ref_qpos, width=640, height=480, stride=2):
+        drawn.update(qpos=qpos, ref=ref_qpos, stride=stride)
+        return [np.full((48, 64, 3), 40 * k, np.uint8) for k in range(0, len(qpos), stride)]
+    monkeypatch.setattr(P, "render_frames", fake_render)
+    logged = []
+    rec.end_of_iteration(5, type("Log", (), {"video": lambda self, *a: logged.append(a)})())
+    assert rec.on and logged and logged[0][0] == "video/world0" and logged[0][4] == 5
+    np.testing.assert_array_equal(drawn["qpos"], torch.stack([q for q, _, _ in seen[2:]]).double().numpy())
+    lib = env.lib
+    for row, (_, c, f) in zip(drawn["ref"], seen[2:]):
+        cmd = lib.command[lib.clip_start[c] + f].double().numpy()
+        np.testing.assert_allclose(row[:3], cmd[58:61])
+        np.testing.assert_allclose(row[3:7], cmd[61:65] / np.linalg.norm(cmd[61:65]), atol=1e-6)
+        np.testing.assert_allclose(row[7:], cmd[0:29])
+    assert drawn["stride"] == P.VIDEO_STRIDE and len(video_frames(tmp_path / "videos" / "iter_5.mp4")) == 2
+
+
+@pytest.mark.skipif(not os.environ.get("YAHMP_SLOW"), reason="slow (Warp's CPU device, ~1 min): YAHMP_SLOW=1")
+def test_capture_video_on_warp(tmp_path):
+    """--capture-video on the MuJoCo Warp backend (its CPU device here; the same torch views of Warp arrays on CUDA):
+    videos at every iteration, 4 and 8 frames, the robot moving."""
+    run = tmp_path / "run"
+    P.main(tiny(P, run, sim="warp", num_envs=2, num_minibatches=1, capture_video=True, video_every=1))
+    for n, frames in ((1, 4), (2, 8)):
+        video = video_frames(run / "videos" / f"iter_{n}.mp4")
+        assert len(video) == frames
+        assert (np.abs(video[0].astype(int) - video[-1].astype(int)).max(-1) > 16).sum() > 100
