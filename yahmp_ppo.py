@@ -2428,14 +2428,17 @@ class VideoRecorder:
     run's last one the ring comes to the host once, the reference poses are read from the motion library and the
     frames rendered offscreen with the reference as a ghost (render_frames: yahmp_eval.py's), to
     <run dir>/videos/iter_<n>.mp4 and the RunLog. One small frame is rendered at start-up: where offscreen rendering
-    fails (no OpenGL), or a video fails later, one warning, then no video for the rest of the run."""
+    fails (no OpenGL), or a video fails later, one warning, then no video for the rest of the run. on=False (no
+    --capture-video, other ranks): does nothing."""
 
-    def __init__(self, env: "TrackingEnv", every: int, last: int, run_dir: Path):
-        self.env, self.every, self.last, self.dir = env, every, last, run_dir / "videos"
+    def __init__(self, env: "TrackingEnv", run_dir: Path, every: int, last: int, on: bool = True):
+        self.env, self.every, self.last, self.dir, self.on = env, every, last, run_dir / "videos", on
+        if not on:
+            return
         L = int(round(VIDEO_S / CONTROL_DT))
         self.qpos = torch.zeros(L, env.qpos.shape[1], device=env.device)  # (L, 36) world 0, ring
         self.clip_frame = torch.zeros(L, 2, dtype=torch.long, device=env.device)  # (L, 2) its reference frame
-        self.n, self.on = 0, True  # steps recorded
+        self.n = 0  # steps recorded
         q0 = env.mjm.qpos0[None]
         self._try(lambda: render_frames(env.mjm, q0, q0, 64, 48), "start-up")
 
@@ -2909,8 +2912,7 @@ def train(args: Args, stop: Optional[StopSignals] = None):
     if iterations == 0 and is_main:
         print(f"nothing to do: the run is at iteration {start_iter} of {args.iterations}")
     guard = RunGuard(stop, args.save_every, start_iter + iterations, start_iter if ckpt else None, device, world_size)
-    video = VideoRecorder(env, args.video_every, start_iter + iterations, run_dir) if is_main and args.capture_video \
-        else None  # --capture-video: world 0 of this rollout
+    video = VideoRecorder(env, run_dir, args.video_every, start_iter + iterations, on=is_main and args.capture_video)
 
     for iteration in range(start_iter, start_iter + iterations):
         if bench is not None:
@@ -2926,8 +2928,7 @@ def train(args: Args, stop: Optional[StopSignals] = None):
                     action = sample_action(obs)
                 buf["obs"][step], buf["critic_obs"][step], buf["actions"][step] = obs, critic_obs, action
                 obs, critic_obs, reward, terminated, truncated, terminal_critic = env.step(action)
-                if video is not None:
-                    video.record()
+                video.record()  # world 0 into the --capture-video ring (nothing without it)
                 with timer("policy"):  # bootstrap time-outs with the value of the state at the time-out
                     reward = bootstrap(reward, terminal_critic, truncated)
                 buf["rewards"][step], buf["dones"][step] = reward, terminated | truncated
@@ -2977,10 +2978,9 @@ def train(args: Args, stop: Optional[StopSignals] = None):
         reason = guard.end_of_iteration(it_done, stats, (actor, critic))  # signals, divergence, periodic saves
         if is_main and reason is not None:
             save(it_done, reason)
-        if video is not None and not guard.stop:
-            video.end_of_iteration(it_done, writer)
         if guard.stop:
             break
+        video.end_of_iteration(it_done, writer)  # --capture-video: a video every --video-every and at the last
 
     report = bench.report(device, world_size) if bench is not None and rank == 0 else None
     if writer is not None:

@@ -260,7 +260,7 @@ def test_recorder_copies_world_0_of_the_rollout(tmp_path, monkeypatch):
     import torch
     monkeypatch.setattr(P, "VIDEO_S", 3 * P.CONTROL_DT)  # a ring of 3 steps
     env = P.TrackingEnv(P.Args(sim="mujoco", device="cpu", num_envs=4))
-    rec = P.VideoRecorder(env, every=1, last=5, run_dir=tmp_path)
+    rec = P.VideoRecorder(env, tmp_path, every=1, last=5)
     seen = []
     for _ in range(5):
         env.step(0.1 * torch.randn(4, 29))
