@@ -1,9 +1,10 @@
 """Watching a run (issue #28, CleanRL's --track and --capture-video) in both trainers, on the CPU (C MuJoCo, 8 envs,
 8 steps): offline W&B runs whose files hold the tensorboard scalars at the same steps and the config; a resume
 continues the same W&B run id and logs no step twice; the videos (world 0 with the reference ghost) have the
-expected frame count and are not blank; a missing wandb is a one-line error; W&B and rendering failures are one
-warning each and the training goes on; the new flags are validated. About 2 min on the 2-core machine (most of it
-software OpenGL: OSMesa draws the robot and its ghost, ~800,000 triangles, in about 0.3 s a frame there)."""
+expected frame count and are not blank; a missing wandb is a one-line error; W&B and rendering failures (simulated:
+no test sends anything over the network) are one warning each and the training goes on; the new flags are
+validated. About 3 min on the 2-core machine (most of it software OpenGL: OSMesa draws the robot and its ghost,
+~800,000 triangles, in 0.3 to 1 s a frame there)."""
 import glob
 import json
 import os
@@ -40,6 +41,7 @@ def wandb_env(monkeypatch, tmp_path, mode: str):
     wandb.teardown()
     monkeypatch.setenv("WANDB_MODE", mode)
     monkeypatch.setenv("WANDB_SILENT", "true")
+    monkeypatch.setenv("WANDB_ERROR_REPORTING", "false")
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
     monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.netrc key
     for var in ("WANDB_CONFIG_DIR", "WANDB_CACHE_DIR", "WANDB_DATA_DIR"):
@@ -177,9 +179,14 @@ def test_track_offline_teacher_student(tmp_path, wandb_offline):
 
 
 def test_wandb_and_rendering_failures_are_warnings(tmp_path, monkeypatch, capsys):
-    """W&B online with no API key (init fails at once, before any network) and a renderer that cannot make a GL
-    context: one warning each, then the run trains to its end with tensorboard and its checkpoint."""
-    wandb = wandb_env(monkeypatch, tmp_path, "online")
+    """W&B that cannot start (the network down: what wandb.init raises then, simulated, so that no test sends
+    anything) and a renderer that cannot make a GL context: one warning each, then the run trains to its end with
+    tensorboard and its checkpoint."""
+    wandb = wandb_env(monkeypatch, tmp_path, "offline")
+
+    def network_down(*a, **k):
+        raise wandb.errors.CommError("Timed out while retrying (simulated)\nConsider increasing the init_timeout")
+    monkeypatch.setattr(wandb, "init", network_down)
 
     def no_gl(*a, **k):
         raise RuntimeError("no OpenGL context (simulated)")
@@ -189,7 +196,8 @@ def test_wandb_and_rendering_failures_are_warnings(tmp_path, monkeypatch, capsys
     out = capsys.readouterr().out
     warnings = [ln for ln in out.splitlines() if ln.startswith("warning:")]
     assert len(warnings) == 2, warnings
-    assert warnings[0].startswith("warning: W&B (--track):") and "the run goes on without W&B" in warnings[0]
+    assert warnings[0] == ("warning: W&B (--track): CommError: Timed out while retrying (simulated); the run goes on "
+                           "without W&B (tensorboard has every scalar)")
     assert warnings[1].startswith("warning: --capture-video failed at start-up (RuntimeError: no OpenGL context")
     assert "it      2/2" in out and (run / "checkpoint.pt").exists() and not (run / "videos").exists()
     assert sorted(tb_scalars(run)[0]) == [1, 2]
