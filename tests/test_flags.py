@@ -38,6 +38,7 @@ ACCEPTED = {
     "update_epochs": {"huge": _UNTIL_STOPPED},
     "save_every": {"huge": "no periodic save: the end and a stop still write checkpoint.pt"},
     "log_every": {"huge": "the console line and scalars of the last iteration only"},
+    "video_every": {"huge": "no periodic video: the end of the run still records one (with --capture-video)"},
     "benchmark_iterations": {"huge": _UNTIL_STOPPED},
     "history": {"zero": "the No-history variant"},
     "future": {"zero": "no future commands (nominal)"},
@@ -128,6 +129,8 @@ STRING_FIELDS = {  # str fields that are not paths -> why the walk leaves them t
     "estop": "remote buttons: parse_combo refuses unknown ones (test_deploy)",
     "lowstate_topic": "a ROS 2 topic name", "lowcmd_topic": "a ROS 2 topic name",
     "sim_remote": "BUTTONS@T presses of the simulated remote (test_deploy_ros)",
+    "wandb_project_name": "a W&B name: validate_watch refuses an empty, overlong or /\\#?%: one (test_watch)",
+    "wandb_entity": "a W&B name: validate_watch refuses an empty, overlong or /\\#?%: one (test_watch)",
     "sim_bad_crc": "T0-T1 windows of wrong CRCs (test_deploy_ros)",
 }
 
