@@ -673,10 +673,11 @@ class Row:
         return float(np.mean(rates))
 
 
-def file_digest(paths: list[Path]) -> str:
+def file_digest(paths: list[Path], names: bool = True) -> str:
+    """sha256 of the files' bytes (and names: a clip's name is its key in the tables)."""
     h = hashlib.sha256()
     for p in paths:
-        h.update(str(p.name).encode())
+        h.update(p.name.encode() if names else b"")
         with open(p, "rb") as fh:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 h.update(block)
@@ -687,12 +688,13 @@ def check_overlap(test: list[Path], train: dict[str, list[Path]], spec: str):
     """Refuse test clips that are training clips (the same file, or the same bytes elsewhere), naming them."""
     train_files = {p.resolve(): run for run, files in train.items() for p in files}
     sizes = {p.stat().st_size for p in train_files}
-    digests = {file_digest([p])[:32]: p for p in train_files if p.stat().st_size in {t.stat().st_size for t in test}}
+    test_sizes = {t.stat().st_size for t in test}
+    digests = {file_digest([p], names=False): p for p in train_files if p.stat().st_size in test_sizes}
     same = []
     for t in test:
         hit = train_files.get(t.resolve())
         if hit is None and t.stat().st_size in sizes:
-            twin = digests.get(file_digest([t])[:32])
+            twin = digests.get(file_digest([t], names=False))
             hit = train_files.get(twin) if twin is not None else None
         if hit is not None:
             same.append((t, hit))

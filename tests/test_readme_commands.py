@@ -48,6 +48,8 @@ NOT_RUN = {  # command (prefix) of a page -> why it is neither run nor parsed he
     "mkdir -p policies": "makes the folder of the released policies (the test links them from ../shared)",
     "cp data/sources/yahmp/assets/models/": "copies the released policies (the test links them from ../shared)",
     ".venv/bin/python -m pytest -q tests": "the test suite that runs this test",
+    "python yahmp_study.py": "the study (tests/test_study.py checks the README's and docs/study.md's study commands "
+                             "and runs its subcommands on tiny studies)",
     "bash tools/gpu_check.sh": "measures a GPU machine (tests/test_gpu_check.py runs it at tiny sizes on the CPU)",
     "source /opt/ros/jazzy/setup.bash": "ROS 2 set-up of the robot laptop (not a script of this repo)",
     "source ~/unitree_ros2/cyclonedds_ws/install/setup.bash": "ROS 2 set-up of the robot laptop",

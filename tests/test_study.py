@@ -1,0 +1,449 @@
+"""yahmp_study.py (docs/study.md): the study's runs, commands and bad input (fast); then, behind YAHMP_SLOW=1, real
+studies on the CPU (two variants x one seed, a few iterations, --sim mujoco, 8 envs): `run` stopped with Ctrl-C
+mid-run and started again (the stopped run continues from its checkpoint, the finished one is not run again),
+`table` on held-out clips (its numbers equal yahmp_eval.py's own table of the same checkpoints; a second call reuses
+the evaluations); and a real single-node SLURM (munged, slurmctld, slurmd from Debian's slurm-wlm and munge, as
+processes with a generated slurm.conf in a temporary folder): an array of two runs, one requeued mid-run with
+`scontrol requeue`, the other sent the time limit's USR1; both resume from their checkpoints to the target, and
+`table` reads both. The SLURM test skips, saying why, where the daemons are absent, and fails instead with
+YAHMP_REQUIRE_SLURM=1 (.ci/run)."""
+import csv
+import json
+import os
+import re
+import shlex
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import yahmp_eval as E
+import yahmp_study as S
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDY = str(ROOT / "yahmp_study.py")
+TRAIN_CLIP = str(ROOT / "assets" / "motions" / "stand_sway.npz")
+TINY = ["--num-envs", "8", "--num-steps", "8", "--update-epochs", "1", "--num-minibatches", "1", "--sim", "mujoco",
+        "--device", "cpu"]
+SLOW = pytest.mark.skipif(not os.environ.get("YAHMP_SLOW"),
+                          reason="slow (real studies on the CPU, about 6 min on 2 cores; CI runs it): YAHMP_SLOW=1")
+
+
+def one_line_error(argv: list[str], *, cwd: Path = ROOT) -> str:
+    """The study's refusal of argv: exit status, one line starting with `error:`, no traceback."""
+    r = subprocess.run([sys.executable, STUDY, *argv], capture_output=True, text=True, cwd=cwd, timeout=300)
+    assert r.returncode != 0, r.stdout
+    err = r.stderr.strip()
+    assert "Traceback" not in err and len(err.splitlines()) == 1 and err.startswith("error: "), err
+    return err
+
+
+def refusal(argv: list[str]) -> str:
+    """The same in this process (faster): the SystemExit message of S.main."""
+    with pytest.raises(SystemExit) as e:
+        S.main(argv)
+    msg = str(e.value.code)
+    assert msg.startswith("error: ") and "\n" not in msg, msg
+    return msg
+
+
+def short_clips(folder: Path, names=("squat_slow", "wave_left"), frames: int = 50) -> Path:
+    """Held-out test clips: the first second of built-in clips the tiny studies do not train on."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        with np.load(ROOT / "assets" / "motions" / f"{name}.npz") as z:
+            arrays = {k: z[k][:frames] if z[k].ndim >= 2 else z[k] for k in z.files}
+        np.savez(folder / f"{name}_1s.npz", **arrays)
+    return folder
+
+
+def record_runs(root: Path, argv: list[str]) -> list:
+    """The runs of a study with their study_run.json written, as `run` and `slurm` write it before starting them."""
+    cmd, extra = S.tyro.cli(S.COMMANDS, args=["plan", "--root", str(root), *argv], return_unknown_args=True)
+    runs = S.study_runs(cmd, extra)
+    for r in runs:
+        r.run_dir.mkdir(parents=True, exist_ok=True)
+        S.write_atomic(r.run_dir / "study_run.json", json.dumps(r.record()))
+    return runs
+
+
+# ------------------------------------------------------------------------------------------------ fast
+def test_plan_is_the_papers_study(capsys, tmp_path):
+    """Defaults: the paper's eight variants x seeds 1 and 2, the teacher-student through its own trainer, every
+    command ending with --resume of its run directory; future and custom variants; pass-through trainer flags."""
+    S.main(["plan", "--root", str(tmp_path / "s")])
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-1] == "16 runs: 16 not started"
+    names = [ln.split()[0] for ln in lines[:-1]]
+    assert names == [f"{v}-s{s}" for v in ("nominal", "pos-ref-only", "no-history", "history-20", "no-residual",
+                                          "stiff", "hand-force", "teacher-student") for s in (1, 2)]
+    flags = {"nominal": "", "pos-ref-only": "--no-ref-vel", "no-history": "--history 0", "history-20": "--history 20",
+             "no-residual": "--no-residual", "stiff": "--actuation stiff", "hand-force": "--hand-force"}
+    for ln in lines[:-1]:
+        name = ln.split()[0]
+        variant, seed = name.rsplit("-s", 1)
+        cmd = ln[ln.index(sys.executable if sys.executable in ln else "python"):]
+        script = "yahmp_teacher_student.py" if variant == "teacher-student" else "yahmp_ppo.py"
+        assert f" {script} {flags.get(variant, '')}".replace("  ", " ") in cmd, ln
+        assert cmd.endswith(f"--seed {seed} --motions assets/motions --resume {tmp_path / 's' / name}"), ln
+        assert "not started" in ln and str(tmp_path / "s" / name) in ln
+    S.main(["plan", "--root", str(tmp_path / "s"), "--variants", "future", "wide=--history 20 --no-residual",
+            "tsh=yahmp_teacher_student.py --history 0", "--seeds", "7", "--iterations", "3", "--num-envs", "8"])
+    out = capsys.readouterr().out.splitlines()
+    assert [ln.split()[0] for ln in out[:-1]] == ["future-s7", "wide-s7", "tsh-s7"]
+    assert "yahmp_ppo.py --future 12 --seed 7" in out[0]
+    assert "yahmp_ppo.py --history 20 --no-residual --seed 7" in out[1]
+    assert "yahmp_teacher_student.py --history 0 --seed 7" in out[2]
+    assert all("--iterations 3 --num-envs 8 --resume" in ln for ln in out[:-1])
+
+
+def test_bad_input_is_one_line(tmp_path):
+    """Each refusal is one line naming the flag or file and the problem, before anything starts or is written."""
+    root = tmp_path / "s"
+    assert "unknown variant 'bogus'" in refusal(["plan", "--root", str(root), "--variants", "bogus"])
+    msg = refusal(["plan", "--root", str(root), "--variants", "x=--histroy 3"])  # the trainer's own parser
+    assert "variant x" in msg and "yahmp_ppo.py refuses" in msg and "--histroy" in msg
+    msg = refusal(["run", "--root", str(root), "--variants", "x=--history 2"])  # the trainer's own validate()
+    assert "variant x" in msg and "--history must be 0 or >= 4" in msg
+    msg = refusal(["plan", "--root", str(root), "--variants", "ts=yahmp_teacher_student.py --actuation soft"])
+    assert "variant ts" in msg and "yahmp_teacher_student.py refuses" in msg and "'soft'" in msg
+    assert "--seed is not for a study run" in refusal(["plan", "--root", str(root), "--seed", "3"])
+    assert "design axis" in refusal(["plan", "--root", str(root), "--no-residual"])
+    assert "--resume is not for a study run" in refusal(["plan", "--variants", "x=--resume foo"])
+    assert "nope" in refusal(["plan", "--root", str(root), "--motions", str(tmp_path / "nope")])
+    assert not root.exists()  # nothing was written
+    # a run directory that holds another study's run, or files no study wrote
+    record_runs(root, ["--variants", "nominal", "--seeds", "1", "--num-envs", "8"])
+    msg = refusal(["plan", "--root", str(root), "--variants", "nominal", "--seeds", "1", "--num-envs", "16"])
+    assert f"{root / 'nominal-s1'} holds another study's run" in msg and "--num-envs 8" in msg
+    S.main(["plan", "--root", str(root), "--variants", "nominal", "--seeds", "1", "--num-envs", "8",
+            "--iterations", "5"])  # a longer study is the same run
+    (root / "stiff-s1").mkdir()
+    (root / "stiff-s1" / "checkpoint.pt").write_bytes(b"")
+    msg = refusal(["run", "--root", str(root), "--variants", "stiff", "--seeds", "1"])
+    assert "stiff-s1 holds files that yahmp_study.py did not start" in msg
+    # table: no --motions, no finished run, test clips that are training clips
+    assert "table needs --motions" in refusal(["table", "--root", str(root)])
+    clips = short_clips(tmp_path / "clips")
+    msg = refusal(["table", "--root", str(root), "--motions", str(clips)])
+    assert f"no finished run in {root}" in msg
+    overlap = tmp_path / "overlap"
+    overlap.mkdir()
+    shutil.copy(ROOT / "assets" / "motions" / "stand_quiet.npz", overlap / "copy_of_a_training_clip.npz")
+    shutil.copy(clips / "squat_slow_1s.npz", overlap)
+    msg = refusal(["table", "--root", str(root), "--motions", str(overlap)])  # nominal-s1 trains on assets/motions
+    assert "1 test clip(s) are training clips of nominal-s1" in msg and "copy_of_a_training_clip.npz" in msg
+    assert "unknown flag(s) --num-envs" in refusal(["table", "--root", str(root), "--motions", str(clips),
+                                                    "--num-envs", "8"])
+    # the same through the command line: exit status, one line, no traceback
+    assert "unknown variant" in one_line_error(["run", "--variants", "nominal", "bogus", "--root", str(root)])
+
+
+def test_slurm_script(capsys, tmp_path):
+    """--dry-run prints the filled template: the array of the unfinished runs, --requeue, the signal before the time
+    limit, each task's run directory and command (--resume of it); bash reads it; the shipped template has the fields."""
+    S.main(["slurm", "--root", str(tmp_path / "s"), "--dry-run", "--iterations", "100"])
+    script = capsys.readouterr().out
+    for line in ("#SBATCH --array=0-15", "#SBATCH --requeue", "#SBATCH --signal=B:USR1@120", "#SBATCH --gres=gpu:1",
+                 "#SBATCH --open-mode=append", f"#SBATCH --output={(tmp_path / 's' / 'slurm').absolute()}/%A_%a.out",
+                 "scontrol requeue", "trap 'kill -TERM \"$pid\" 2>/dev/null' TERM"):
+        assert line in script, line
+    cases = re.findall(r"^  (\d+)\) RUN_DIR=(\S+)  # (\S+)\n     CMD=\((.*)\) ;;$", script, re.M)
+    assert [int(c[0]) for c in cases] == list(range(16))
+    for _, run_dir, name, cmd in cases:
+        words = shlex.split(cmd)
+        assert words[-2:] == ["--resume", run_dir] and run_dir.endswith(name) and "--iterations" in words
+    assert subprocess.run(["bash", "-n"], input=script, text=True).returncode == 0
+    assert not (tmp_path / "s").exists()  # a dry run writes nothing
+    bad = tmp_path / "bad.sbatch"
+    bad.write_text("#!/bin/bash\n#SBATCH --array={{ARRAY}}\n")
+    assert "lacks the field(s) {{JOB_NAME}}" in refusal(["slurm", "--root", str(tmp_path / "s"), "--template",
+                                                          str(bad), "--dry-run"])
+
+
+def test_table_metrics_are_yahmp_evals():
+    """The study reads yahmp_eval.py's per_clip.csv: its metric names and headers are the evaluation's."""
+    assert S.ERROR_METRICS == E.ERROR_METRICS and S.TORQUE_METRICS == E.TORQUE_METRICS
+    assert all(S.HEADERS[k] == E.HEADERS[k] for k in S.ERROR_METRICS)
+    assert set(E.PER_CLIP_COLS) >= {"clip", "valid", "success", "flag", *S.ERROR_METRICS, *S.TORQUE_METRICS}
+
+
+def doc_commands() -> list[list[str]]:
+    """The commands (words) of the fenced bash blocks of docs/study.md, then the study commands of README.md."""
+    out = []
+    for doc in ("docs/study.md", "README.md"):
+        for block in re.findall(r"```bash\n(.*?)```", (ROOT / doc).read_text(), re.S):
+            pending = ""
+            for line in block.replace("\\\n", " ").splitlines():
+                pending = f"{pending}\n{line}" if pending else line
+                try:
+                    words = shlex.split(pending, comments=True)
+                except ValueError:  # an open quote: the command goes on
+                    continue
+                pending = ""
+                if words and (doc == "docs/study.md" or "yahmp_study.py" in words):
+                    out.append(words)
+    return out
+
+
+def test_doc_commands_work(tmp_path, monkeypatch, capsys):
+    """Every command of docs/study.md (and the study commands of the README), in a folder laid out as they assume:
+    the split and the copy of the template run; `plan`, `run` and `slurm` check their whole study (every run through
+    its trainer's parser, the clips, the template; slurm as --dry-run); `table` parses and its clips exist. The slow
+    tests below run the same subcommands for real."""
+    monkeypatch.chdir(tmp_path)
+    for name in ("assets", "tools"):
+        (tmp_path / name).symlink_to(ROOT / name)
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "clips").symlink_to(ROOT / "assets" / "motions")
+    import yahmp_motions as M
+    seen = set()
+    for words in doc_commands():
+        if words[0] == "cp":
+            shutil.copy(words[1], words[2])
+            continue
+        assert words[0] == "python" and words[1] in ("yahmp_motions.py", "yahmp_study.py"), words
+        if words[1] == "yahmp_motions.py":
+            assert M.main(words[2:]) == 0
+            continue
+        cmd, extra = S.tyro.cli(S.COMMANDS, args=words[2:], return_unknown_args=True)
+        seen.add(words[2])
+        if isinstance(cmd, S.Table):
+            assert not extra and Path(cmd.motions).exists(), words
+            continue
+        runs = S.study_runs(cmd, extra)
+        assert runs and all(r.command()[-1] == str(r.run_dir) for r in runs)
+        if isinstance(cmd, S.Slurm):
+            S.main([*words[2:], "--dry-run"])
+            assert "#SBATCH --array=0-" in capsys.readouterr().out
+    assert seen == {"plan", "run", "slurm", "table"}
+
+
+# ------------------------------------------------------------------------------------------------ slow: on this machine
+def wait_for(pred, timeout: float, what: str, poll: float = 0.5):
+    t_end = time.time() + timeout
+    while time.time() < t_end:
+        if pred():
+            return
+        time.sleep(poll)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def log_has(path: Path, pattern: str) -> bool:
+    return path.is_file() and re.search(pattern, path.read_text(errors="replace"), re.M) is not None
+
+
+def iteration(path: Path) -> int:
+    return int(torch.load(path, map_location="cpu", weights_only=False)["iteration"])
+
+
+@SLOW
+def test_local_study_stops_continues_and_tabulates(tmp_path):
+    """`run` with one worker: Ctrl-C while the second run trains stops it cleanly (130, how to continue); the same
+    command again skips the finished run (not started again: one attempt in its log, its checkpoint untouched) and
+    continues the stopped one from its checkpoint to the target. `table` evaluates both on held-out clips: the
+    ablation and torque tables, box plots, tests, equal to yahmp_eval.py's own table of the two checkpoints; a second
+    `table` reuses the evaluations."""
+    root = tmp_path / "study"
+    argv = ["run", "--root", str(root), "--variants", "nominal", "stiff", "--seeds", "1", "--motions", TRAIN_CLIP,
+            "--iterations", "4", *TINY]
+    t0 = time.time()
+    p = subprocess.Popen([sys.executable, STUDY, *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True)
+    stiff_log = root / "stiff-s1" / "train.log"
+    wait_for(lambda: log_has(stiff_log, r"^it\s+1/4 "), 400, "the second run's first iteration")
+    p.send_signal(signal.SIGINT)
+    out = p.communicate(timeout=200)[0]
+    assert p.returncode == 130, out
+    assert "stopped (signal 2): every run checkpointed; continue with:" in out and "Traceback" not in out, out
+    nominal_ck = root / "nominal-s1" / "checkpoint.pt"
+    assert iteration(nominal_ck) == 4
+    k = iteration(root / "stiff-s1" / "checkpoint.pt")
+    assert 1 <= k < 4 and (root / "stiff-s1" / "exit_status").read_text().strip() == "130"
+    plan = subprocess.run([sys.executable, STUDY, "plan", *argv[1:]], cwd=ROOT, capture_output=True, text=True)
+    assert re.search(r"^nominal-s1\s+done \(4 of 4\)", plan.stdout, re.M), plan.stdout
+    assert re.search(rf"^stiff-s1\s+iteration {k} of 4", plan.stdout, re.M), plan.stdout
+    mtime = nominal_ck.stat().st_mtime_ns
+    again = subprocess.run([sys.executable, STUDY, *argv], cwd=ROOT, capture_output=True, text=True, timeout=400)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "nominal-s1: done (4 of 4), skipped" in again.stdout and "1 of 2 runs to train" in again.stdout
+    assert nominal_ck.stat().st_mtime_ns == mtime
+    assert (root / "nominal-s1" / "train.log").read_text().count("==== yahmp_study.py") == 1
+    assert log_has(stiff_log, rf"^resumed \S+stiff-s1/checkpoint.pt at iteration {k}$")
+    assert iteration(root / "stiff-s1" / "checkpoint.pt") == 4 and "2 of 2 runs done" in again.stdout
+    t_run = time.time() - t0
+
+    clips = short_clips(tmp_path / "test_clips")
+    table = ["table", "--root", str(root), "--motions", str(clips)]
+    r = subprocess.run([sys.executable, STUDY, *table], cwd=ROOT, capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stdout + r.stderr
+    res = root / "results"
+    for f in ("ablation.md", "ablation.tex", "ablation.csv", "torque.md", "torque.tex", "box_plots.png",
+              "box_plots.pdf", "wilcoxon.csv", "summary.json"):
+        assert (res / f).is_file(), f
+    md = (res / "ablation.md").read_text()
+    assert "| Nominal | 100.0% |" in md or "| Nominal |" in md
+    assert re.search(r"\| Stiffer fixed-scale \| [\d.]+% \| .*\(([+-]\d+)%\)", md), md
+    assert "| Stiffer fixed-scale |" in (res / "torque.md").read_text()
+    # the same two checkpoints in one yahmp_eval.py call: its table (relative to the first policy) is the study's
+    ev = tmp_path / "eval"
+    subprocess.run([sys.executable, str(ROOT / "yahmp_eval.py"), "--ckpt", str(nominal_ck),
+                    str(root / "stiff-s1" / "checkpoint.pt"), "--names", "nominal,stiff", "--motions", str(clips),
+                    "--sim", "mujoco", "--out", str(ev), "--no-plots"], cwd=ROOT, check=True, capture_output=True)
+    with open(ev / "table.csv") as fh:
+        theirs = {row["policy"]: row for row in csv.DictReader(fh) if row["subset"] == "all"}
+    with open(res / "ablation.csv") as fh:
+        ours = {row["variant"]: row for row in csv.DictReader(fh)}
+    for label, name in (("Nominal", "nominal"), ("Stiffer fixed-scale", "stiff")):
+        assert float(ours[label]["success_rate"]) == float(theirs[name]["success_rate_mean"])
+        for k in S.ERROR_METRICS + S.TORQUE_METRICS:
+            for s in ("mean", "std"):
+                assert float(ours[label][f"{k}_{s}"]) == pytest.approx(float(theirs[name][f"{k}_{s}"]), rel=1e-9)
+        if name == "stiff":
+            for k in S.ERROR_METRICS:
+                assert float(ours[label][f"{k}_rel"]) == pytest.approx(float(theirs[name][f"{k}_rel"]), rel=1e-9)
+    r2 = subprocess.run([sys.executable, STUDY, *table], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r2.returncode == 0 and r2.stdout.count("evaluation reused") == 2, r2.stdout + r2.stderr
+    print(f"run, stop, continue: {t_run:.0f} s; tables: {time.time() - t0 - t_run:.0f} s")
+
+
+# ------------------------------------------------------------------------------------------------ slow: SLURM
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def local_slurm(tmp_path_factory):
+    """A single-node SLURM on localhost: munged, slurmctld and slurmd as processes (no systemd), a generated
+    slurm.conf and munge key in a temporary folder; stopped at the end. Yields the environment its commands need."""
+    need = ["munged", "slurmctld", "slurmd", "sbatch", "scontrol", "squeue", "scancel"]
+    missing = [b for b in need if shutil.which(b) is None and not Path(f"/usr/sbin/{b}").exists()]
+    if missing or os.geteuid() != 0:
+        why = (f"needs SLURM and munge ({', '.join(missing)} not found; Debian: apt-get install slurm-wlm munge)"
+               if missing else "needs root (slurmd runs the jobs as their user)")
+        (pytest.fail if os.environ.get("YAHMP_REQUIRE_SLURM") == "1" else pytest.skip)(why)
+    d = tmp_path_factory.mktemp("slurm")
+    d.chmod(0o755)
+    for sub in ("munge", "state", "spool", "log"):
+        (d / sub).mkdir()
+    (d / "munge").chmod(0o700)
+    key = d / "munge" / "munge.key"
+    key.write_bytes(os.urandom(1024))
+    key.chmod(0o400)
+    host = socket.gethostname().split(".")[0]
+    sock = d / "munge" / "munge.socket"
+    conf = d / "slurm.conf"
+    conf.write_text(f"""ClusterName=yahmptest
+SlurmctldHost={host}(127.0.0.1)
+SlurmctldPort={free_port()}
+SlurmdPort={free_port()}
+SlurmUser=root
+AuthType=auth/munge
+AuthInfo=socket={sock}
+CredType=cred/munge
+StateSaveLocation={d / 'state'}
+SlurmdSpoolDir={d / 'spool'}
+SlurmctldPidFile={d / 'slurmctld.pid'}
+SlurmdPidFile={d / 'slurmd.pid'}
+SlurmctldLogFile={d / 'log' / 'slurmctld.log'}
+SlurmdLogFile={d / 'log' / 'slurmd.log'}
+ProctrackType=proctrack/linuxproc
+TaskPlugin=task/none
+JobAcctGatherType=jobacct_gather/none
+AccountingStorageType=accounting_storage/none
+SchedulerType=sched/builtin
+SelectType=select/cons_tres
+SelectTypeParameters=CR_CPU
+ReturnToService=2
+MpiDefault=none
+KillWait=60
+NodeName={host} NodeAddr=127.0.0.1 CPUs={os.cpu_count()} State=UNKNOWN
+PartitionName=debug Nodes={host} Default=YES MaxTime=INFINITE State=UP
+""")
+    env = {**os.environ, "SLURM_CONF": str(conf)}
+    sbin = lambda b: shutil.which(b) or f"/usr/sbin/{b}"  # noqa: E731
+    daemons = [subprocess.Popen([sbin("munged"), "-F", "--force", f"--socket={sock}", f"--key-file={key}",
+                                 f"--log-file={d / 'log' / 'munged.log'}", f"--pid-file={d / 'munge' / 'pid'}",
+                                 f"--seed-file={d / 'munge' / 'seed'}"], env=env)]
+    try:
+        wait_for(sock.exists, 30, "munged's socket")
+        daemons.append(subprocess.Popen([sbin("slurmctld"), "-D", "-f", str(conf)], env=env,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        daemons.append(subprocess.Popen([sbin("slurmd"), "-D", "-f", str(conf), "-N", host], env=env,
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        wait_for(lambda: "idle" in subprocess.run(["sinfo", "-h", "-o", "%T"], env=env, capture_output=True,
+                                                   text=True).stdout, 60, "the node to be idle")
+        yield env
+    finally:
+        subprocess.run(["scancel", "--user", "root"], env=env, capture_output=True)  # this private cluster's jobs
+        for p in reversed(daemons):  # slurmd, slurmctld, munged: the processes this fixture started
+            p.terminate()
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def job_state(env: dict, job: str) -> str:
+    r = subprocess.run(["squeue", "-h", "-j", job, "-o", "%T"], env=env, capture_output=True, text=True)
+    return r.stdout.strip()
+
+
+def release_when_pending(env: dict, job: str):
+    """A requeued job waits for its begin time (SLURM holds it ~2 minutes): start it now once it is pending."""
+    wait_for(lambda: job_state(env, job) == "PENDING", 120, f"{job} to be requeued (pending)")
+    subprocess.run(["scontrol", "update", f"JobId={job}", "StartTime=now"], env=env, check=True)
+
+
+@SLOW
+def test_slurm_array_survives_requeue_and_time_limit(local_slurm, tmp_path):
+    """`slurm` with the shipped template (its GPU, memory, CPU and time lines dropped: the test node has no GPU): an
+    array of two runs. Task 0 (nominal) is requeued mid-run with `scontrol requeue` (what a preemption does), task 1
+    (teacher-student) gets the batch-shell USR1 that --signal=B:USR1@120 sends before the time limit: it checkpoints
+    and requeues itself. Both resume from their checkpoints and end at the target iteration; `table` reads both."""
+    env = local_slurm
+    template = tmp_path / "study.sbatch"
+    template.write_text("".join(ln for ln in (ROOT / "tools" / "study.sbatch").read_text().splitlines(True)
+                                if not re.match(r"#SBATCH --(gres|mem|cpus-per-task|time)=", ln)))
+    root = tmp_path / "study"
+    argv = ["--root", str(root), "--variants", "nominal", "teacher-student", "--seeds", "1", "--motions", TRAIN_CLIP,
+            "--iterations", "4", *TINY]
+    t0 = time.time()
+    r = subprocess.run([sys.executable, STUDY, "slurm", "--template", str(template), *argv], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    job = re.search(r"as job (\d+) \(2 tasks\)", r.stdout).group(1)
+    nominal, ts = root / "nominal-s1", root / "teacher-student-s1"
+    wait_for(lambda: log_has(nominal / "train.log", r"^it\s+2/4 "), 400, "nominal's iteration 2")
+    subprocess.run(["scontrol", "requeue", f"{job}_0"], env=env, check=True)
+    wait_for(lambda: log_has(ts / "train.log", r"^\[teacher\] it\s+2/4 "), 400, "the teacher's iteration 2")
+    subprocess.run(["scancel", "--batch", "--signal=USR1", f"{job}_1"], env=env, check=True)
+    release_when_pending(env, f"{job}_0")
+    release_when_pending(env, f"{job}_1")
+    wait_for(lambda: job_state(env, job) == "", 600, "the array to finish", poll=2)
+    for run, ck in ((nominal, nominal / "checkpoint.pt"), (ts, ts / "student" / "checkpoint.pt")):
+        log = (run / "train.log").read_text()
+        assert "restart 0" in log and "restart 1" in log, log
+        m = re.search(r"^(?:\[teacher\] )?resumed \S+ at iteration (\d+)$", log, re.M)
+        assert m and int(m.group(1)) >= 2, log
+        assert iteration(ck) == 4 and (run / "exit_status").read_text().strip() == "0"
+    assert "time limit near" in (root / "slurm" / f"{job}_1.out").read_text()
+    plan = subprocess.run([sys.executable, STUDY, "plan", *argv], cwd=ROOT, capture_output=True, text=True)
+    assert "2 runs: 2 done" in plan.stdout and "done (student 4 of 4)" in plan.stdout, plan.stdout
+    t_slurm = time.time() - t0
+    clips = short_clips(tmp_path / "test_clips", names=("squat_slow",))
+    r = subprocess.run([sys.executable, STUDY, "table", "--root", str(root), "--motions", str(clips)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=400)
+    assert r.returncode == 0, r.stdout + r.stderr
+    md = (root / "results" / "ablation.md").read_text()
+    assert "| Nominal |" in md and "| Teacher-student |" in md
+    print(f"slurm array with a requeue and a time-limit signal: {t_slurm:.0f} s; table {time.time() - t0 - t_slurm:.0f} s")
