@@ -16,7 +16,6 @@ parsers before anything starts.
 """
 import contextlib
 import csv
-import dataclasses
 import datetime
 import fcntl
 import hashlib
@@ -137,7 +136,7 @@ def fail(msg: str):
 
 def tyro_message(text: str) -> str:
     """The one line that matters of a tyro error box (its title, then the message)."""
-    lines = [ln.strip(" │|") .strip() for ln in text.splitlines()]
+    lines = [ln.strip(" │|") for ln in text.splitlines()]
     lines = [ln for ln in lines if ln and not set(ln) <= set("-─━╭╮╰╯═ ")]
     return lines[1] if len(lines) > 1 else (lines[0] if lines else "refused")
 
@@ -175,7 +174,7 @@ def check_flags(words: list[str], what: str, design_ok: bool):
             fail(f"{what}: {flag} is not for a study run ({RESERVED.get(flag, 'no training run')})")
         axis = flag.removeprefix("--").removeprefix("no-").replace("-", "_")
         if not design_ok and flag.startswith("--") and axis in DESIGN_FLAGS:
-            fail(f"{what}: {flag} is a design axis: give it to a variant, e.g. --variants 'mine=\"{w} ...\"'")
+            fail(f"{what}: {flag} is a design axis: it belongs to a variant (--variants nominal 'mine={flag} ...')")
 
 
 def parse_variant(spec: str) -> tuple[str, str, str, list[str]]:
@@ -407,6 +406,7 @@ class Worker:
     offset: int  # bytes of the log read so far
     line: str = "starting"
     t_start: float = 0.0
+    signalled: bool = False  # the study's stop was forwarded to it
 
 
 def visible_gpus() -> list[str]:
@@ -485,14 +485,14 @@ class Console:
             self.drawn = 0
 
     def show(self, workers: list[Worker]):
-        lines = {w.run.name: f"  {w.run.name}: {w.line}" for w in workers}
+        now = time.time()
+        lines = {w.run.name: f"  {w.run.name}: {w.line} | {(now - w.t_start) / 60:.1f} min" for w in workers}
         if self.tty:
             self.clear()
             sys.stdout.write("".join(f"{ln}\n" for ln in lines.values()))
             sys.stdout.flush()
             self.drawn = len(lines)
             return
-        now = time.time()
         for name, ln in lines.items():
             last = self.printed.get(name)
             if last is None or (last[1] != ln and now - last[0] >= 30):
@@ -508,18 +508,22 @@ def run_local(cmd: Run, runs: list[StudyRun], argv: list[str]) -> int:
         if states[r.name].kind in ("done", "running"):
             print(f"{r.name}: {states[r.name].text}, skipped")
     gpus = visible_gpus()
-    workers = cmd.workers or max(len(gpus), 1)
+    workers = cmd.workers if cmd.workers is not None else max(len(gpus), 1)
     if workers < 1:
         fail(f"--workers must be >= 1 (got {workers})")
     print(f"{len(todo)} of {len(runs)} runs to train, {workers} at a time "
           f"({'on GPUs ' + ','.join(gpus) if gpus else 'on the CPU'}); logs: <run dir>/train.log", flush=True)
     stop = {"signum": 0}
 
-    def on_signal(signum, _frame):  # forwarded to every trainer: each finishes its iteration and checkpoints
+    def forward(w: Worker, signum: int):  # each trainer finishes its iteration and checkpoints (a second: at once)
+        w.signalled = True
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(w.proc.pid, signal.SIGINT if signum == signal.SIGINT else signal.SIGTERM)
+
+    def on_signal(signum, _frame):
         stop["signum"] = signum
         for w in active:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(w.proc.pid, signal.SIGINT if signum == signal.SIGINT else signal.SIGTERM)
+            forward(w, signum)
 
     active: list[Worker] = []
     results: dict[str, int] = {}
@@ -549,6 +553,9 @@ def run_local(cmd: Run, runs: list[StudyRun], argv: list[str]) -> int:
             console.show(active)
             if stop["signum"]:
                 todo = []
+                for w in active:  # one started as the signal came
+                    if not w.signalled:
+                        forward(w, stop["signum"])
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -628,8 +635,8 @@ def run_slurm(cmd: Slurm, runs: list[StudyRun]) -> int:
     if out.returncode != 0:
         fail(f"sbatch {path} failed: {(out.stderr or out.stdout).strip().splitlines()[-1:]}")
     job = out.stdout.strip().split(";")[0]
-    print(f"submitted {path} as job {job} ({len(todo)} tasks); task logs {log_dir}/{job}_<task>.out, "
-          f"each run's output in <run dir>/train.log; states: {shlex.join([python_command(), os.path.relpath(__file__), 'plan', '--root', cmd.root])} ...")
+    print(f"submitted {path} as job {job} ({len(todo)} tasks); task logs {log_dir}/{job}_<task>.out, each run's "
+          "output in <run dir>/train.log; the states: this command with `plan` instead of `slurm`")
     return 0
 
 
@@ -814,10 +821,10 @@ def render_table(table: list[dict], metrics: list[str], latex: bool, prec=lambda
     head = ["variant", "success", *[(LATEX if latex else HEADERS)[k] for k in metrics]]
     lines = []
     for t in table:
-        cells = [t["row"].label, f"{100 * t['success']:.1f}" + (r"\%" if latex else "%"),
+        label = t["row"].label.replace("_", r"\_") if latex else t["row"].label
+        cells = [label, f"{100 * t['success']:.1f}" + (r"\%" if latex else "%"),
                  *[cell(t[k]["mean"], t[k]["std"], t[k]["rel"], t[k]["bold"], latex, prec(k)) for k in metrics]]
-        lines.append(" & ".join(c.replace("_", r"\_") if latex and i == 0 else c for i, c in enumerate(cells))
-                     + r" \\" if latex else "| " + " | ".join(cells) + " |")
+        lines.append(" & ".join(cells) + r" \\" if latex else "| " + " | ".join(cells) + " |")
     if latex:
         return [r"\begin{tabular}{l" + "c" * (len(head) - 1) + "}", r"\toprule", " & ".join(head) + r" \\",
                 r"\midrule", *lines, r"\bottomrule", r"\end{tabular}"]
@@ -911,7 +918,8 @@ def run_table(cmd: Table) -> int:
     if len(seeds) > 1:
         for s in seeds:
             sub = [r for r in rows if s in r.per_seed]
-            md += ["", f"## Seed {s} only", "", *render_table(metric_table(sub, ERROR_METRICS, s), ERROR_METRICS, False)]
+            md += ["", f"## Seed {s} only", "",
+                   *render_table(metric_table(sub, ERROR_METRICS, s), ERROR_METRICS, False)]
     tests = wilcoxon_tests(rows)
     md += ["", f"## Paired Wilcoxon signed-rank tests against {ref} (Holm-corrected p, over motions)", "",
            "| variant | " + " | ".join(HEADERS[k] for k in ERROR_METRICS) + " |", "|---|" + "---|" * len(ERROR_METRICS)]
@@ -960,10 +968,11 @@ def run_table(cmd: Table) -> int:
         w.writeheader()
         w.writerows(tests)
         write_atomic(out / "wilcoxon.csv", buf.getvalue())
+    every = ERROR_METRICS + TORQUE_METRICS
     summary = {"test_clips": cmd.motions, "reference": ref, "seeds": seeds, "notes": notes, "wilcoxon": tests,
                "trends": tr, "rows": [{"label": t["row"].label, "key": t["row"].key, "seeds": sorted(t["row"].per_seed),
-                                       "success_rate": t["success"], **{k: t[k] for k in ERROR_METRICS + TORQUE_METRICS}}
-                                      for t in metric_table(rows, ERROR_METRICS + TORQUE_METRICS)]}
+                                       "success_rate": t["success"], **{k: t[k] for k in every}}
+                                      for t in metric_table(rows, every)]}
     write_atomic(out / "summary.json", json.dumps(summary, indent=1, default=float))
     written += ["box_plots.png", "box_plots.pdf", "wilcoxon.csv", "summary.json"]
     print("\n" + "\n".join(render_table(main_table, ERROR_METRICS, False)))

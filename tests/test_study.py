@@ -148,7 +148,8 @@ def test_bad_input_is_one_line(tmp_path):
 
 def test_slurm_script(capsys, tmp_path):
     """--dry-run prints the filled template: the array of the unfinished runs, --requeue, the signal before the time
-    limit, each task's run directory and command (--resume of it); bash reads it; the shipped template has the fields."""
+    limit, each task's run directory and command (--resume of it); bash reads it; a template without the fields is
+    refused."""
     S.main(["slurm", "--root", str(tmp_path / "s"), "--dry-run", "--iterations", "100"])
     script = capsys.readouterr().out
     for line in ("#SBATCH --array=0-15", "#SBATCH --requeue", "#SBATCH --signal=B:USR1@120", "#SBATCH --gres=gpu:1",
@@ -246,14 +247,16 @@ def iteration(path: Path) -> int:
 
 @SLOW
 def test_local_study_stops_continues_and_tabulates(tmp_path):
-    """`run` with one worker: Ctrl-C while the second run trains stops it cleanly (130, how to continue); the same
-    command again skips the finished run (not started again: one attempt in its log, its checkpoint untouched) and
-    continues the stopped one from its checkpoint to the target. `table` evaluates both on held-out clips: the
-    ablation and torque tables, box plots, tests, equal to yahmp_eval.py's own table of the two checkpoints; a second
-    `table` reuses the evaluations."""
-    root = tmp_path / "study"
-    argv = ["run", "--root", str(root), "--variants", "nominal", "stiff", "--seeds", "1", "--motions", TRAIN_CLIP,
-            "--iterations", "4", *TINY]
+    """docs/study.md's tiny CPU study, its two commands as written there (in a temporary --root). `run` (one
+    worker): Ctrl-C while the second run trains stops it cleanly (130, how to continue); the same command again
+    skips the finished run (not started again: one attempt in its log, its checkpoint untouched) and continues the
+    stopped one from its checkpoint to the target. `table` evaluates both on a held-out clip: the ablation and
+    torque tables, box plots, tests, equal to yahmp_eval.py's own table of the two checkpoints; a second `table`
+    reuses the evaluations."""
+    root = tmp_path / "tiny_study"
+    tiny = [w for w in doc_commands() if "runs/tiny_study" in w]  # docs/study.md's CPU study, as written there
+    assert [w[2] for w in tiny] == ["run", "table"]
+    argv, table = ([str(root) if a == "runs/tiny_study" else a for a in w[2:]] for w in tiny)
     t0 = time.time()
     p = subprocess.Popen([sys.executable, STUDY, *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                          text=True)
@@ -280,8 +283,7 @@ def test_local_study_stops_continues_and_tabulates(tmp_path):
     assert iteration(root / "stiff-s1" / "checkpoint.pt") == 4 and "2 of 2 runs done" in again.stdout
     t_run = time.time() - t0
 
-    clips = short_clips(tmp_path / "test_clips")
-    table = ["table", "--root", str(root), "--motions", str(clips)]
+    clips = table[table.index("--motions") + 1]
     r = subprocess.run([sys.executable, STUDY, *table], cwd=ROOT, capture_output=True, text=True, timeout=400)
     assert r.returncode == 0, r.stdout + r.stderr
     res = root / "results"
@@ -295,7 +297,7 @@ def test_local_study_stops_continues_and_tabulates(tmp_path):
     # the same two checkpoints in one yahmp_eval.py call: its table (relative to the first policy) is the study's
     ev = tmp_path / "eval"
     subprocess.run([sys.executable, str(ROOT / "yahmp_eval.py"), "--ckpt", str(nominal_ck),
-                    str(root / "stiff-s1" / "checkpoint.pt"), "--names", "nominal,stiff", "--motions", str(clips),
+                    str(root / "stiff-s1" / "checkpoint.pt"), "--names", "nominal,stiff", "--motions", clips,
                     "--sim", "mujoco", "--out", str(ev), "--no-plots"], cwd=ROOT, check=True, capture_output=True)
     with open(ev / "table.csv") as fh:
         theirs = {row["policy"]: row for row in csv.DictReader(fh) if row["subset"] == "all"}
@@ -373,7 +375,8 @@ PartitionName=debug Nodes={host} Default=YES MaxTime=INFINITE State=UP
     sbin = lambda b: shutil.which(b) or f"/usr/sbin/{b}"  # noqa: E731
     daemons = [subprocess.Popen([sbin("munged"), "-F", "--force", f"--socket={sock}", f"--key-file={key}",
                                  f"--log-file={d / 'log' / 'munged.log'}", f"--pid-file={d / 'munge' / 'pid'}",
-                                 f"--seed-file={d / 'munge' / 'seed'}"], env=env)]
+                                 f"--seed-file={d / 'munge' / 'seed'}"], env=env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)]
     try:
         wait_for(sock.exists, 30, "munged's socket")
         daemons.append(subprocess.Popen([sbin("slurmctld"), "-D", "-f", str(conf)], env=env,
@@ -446,4 +449,5 @@ def test_slurm_array_survives_requeue_and_time_limit(local_slurm, tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     md = (root / "results" / "ablation.md").read_text()
     assert "| Nominal |" in md and "| Teacher-student |" in md
-    print(f"slurm array with a requeue and a time-limit signal: {t_slurm:.0f} s; table {time.time() - t0 - t_slurm:.0f} s")
+    print(f"slurm array with a requeue and a time-limit signal: {t_slurm:.0f} s; "
+          f"table {time.time() - t0 - t_slurm:.0f} s")
