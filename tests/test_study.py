@@ -451,3 +451,24 @@ def test_slurm_array_survives_requeue_and_time_limit(local_slurm, tmp_path):
     assert "| Nominal |" in md and "| Teacher-student |" in md
     print(f"slurm array with a requeue and a time-limit signal: {t_slurm:.0f} s; "
           f"table {time.time() - t0 - t_slurm:.0f} s")
+
+
+@SLOW
+def test_released_policies_join_the_table(tmp_path, shared_dir):
+    """`table --onnx --twist2`: the released YAHMP policy (wrists' reference at 0, as it was trained) and TWIST2's
+    (C MuJoCo) as extra rows beside a study's run, relative to its nominal."""
+    root = tmp_path / "study"
+    r = subprocess.run([sys.executable, STUDY, "run", "--root", str(root), "--variants", "nominal", "--seeds", "1",
+                        "--motions", TRAIN_CLIP, "--iterations", "2", *TINY], cwd=ROOT, capture_output=True, text=True,
+                       timeout=400)
+    assert r.returncode == 0, r.stdout + r.stderr
+    clips = short_clips(tmp_path / "test_clips", names=("squat_slow",))
+    onnx, twist2 = shared_dir / "policies" / "g1_yahmp.onnx", shared_dir / "policies" / "twist2_1017_25k.onnx"
+    r = subprocess.run([sys.executable, STUDY, "table", "--root", str(root), "--motions", str(clips), "--onnx",
+                        str(onnx), "--twist2", str(twist2)], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    md = (root / "results" / "ablation.md").read_text()
+    assert "| Nominal |" in md and re.search(r"\| g1_yahmp \| .*\([+-]\d+%\)", md) and "| twist2_1017_25k |" in md, md
+    evals = root / "results" / "evals"
+    assert json.loads((evals / "onnx-g1_yahmp" / "summary.json").read_text())["wrist_ref"] == "zero"
+    assert json.loads((evals / "twist2-twist2_1017_25k" / "summary.json").read_text())["sim"] == "mujoco"
