@@ -269,15 +269,19 @@ def study_runs(study: Study, extra: list[str]) -> list[StudyRun]:
     return runs
 
 
+RESUME_SETTINGS = ("--iterations", "--device", "--sim", "--save-every", "--log-every")  # a resume takes them anew
+
+
 def identity(record: dict) -> tuple:
-    """What makes two runs the same run: the trainer and its arguments, less --iterations (a study may go longer)."""
+    """What makes two runs the same run: the trainer and its arguments, less the settings a resume takes from the
+    command line (the trainers' own rule: a study may go longer, or continue on another device)."""
     args, out, skip = record["args"], [], False
-    for i, a in enumerate(args):
+    for a in args:
         if skip:
             skip = False
-        elif a == "--iterations":
+        elif a in RESUME_SETTINGS:
             skip = True
-        elif not a.startswith("--iterations="):
+        elif a.split("=", 1)[0] not in RESUME_SETTINGS:
             out.append(a)
     return record["script"], tuple(out)
 
@@ -366,7 +370,10 @@ def run_state(run: StudyRun) -> State:
     where = f"{stage} " if stage else ""
     done = it >= n and stage in ("", "student")
     status = run.run_dir / "exit_status"
-    code = int(status.read_text().split()[0]) if status.is_file() else None
+    try:
+        code = int(status.read_text().split()[0]) if status.is_file() else None
+    except (ValueError, IndexError):
+        code = None  # an unreadable status says nothing
     if done:
         return State("done", it, stage, f"done ({where}{it} of {n})")
     if is_running(run.run_dir):
@@ -844,14 +851,22 @@ def wilcoxon_tests(rows: list[Row]) -> list[dict]:
             p = float(wilcoxon(diff).pvalue) if len(diff) >= 2 and np.any(diff != 0) else float("nan")
             tests.append({"variant": r.label, "metric": k, "n": len(common), "p": p,
                           "median_diff": float(np.median(diff)) if len(diff) else float("nan")})
-    finite = sorted((t for t in tests if np.isfinite(t["p"])), key=lambda t: t["p"])
-    running = 0.0
-    for i, t in enumerate(finite):  # Holm-Bonferroni
-        running = max(running, min(1.0, (len(finite) - i) * t["p"]))
-        t["p_holm"] = running
+    finite = [t for t in tests if np.isfinite(t["p"])]
+    for t, p in zip(finite, holm([t["p"] for t in finite])):
+        t["p_holm"] = p
     for t in tests:
         t.setdefault("p_holm", float("nan"))
     return tests
+
+
+def holm(pvals: list[float]) -> list[float]:
+    """Holm-Bonferroni adjusted p-values (yahmp_eval.py's)."""
+    p = np.asarray(pvals, float)
+    adj, running = np.empty_like(p), 0.0
+    for rank, i in enumerate(np.argsort(p)):
+        running = max(running, min(1.0, (len(p) - rank) * p[i]))
+        adj[i] = running
+    return adj.tolist()
 
 
 def trends(rows: list[Row], seeds: list[int]) -> list[dict]:

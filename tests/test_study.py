@@ -176,6 +176,42 @@ def test_table_metrics_are_yahmp_evals():
     assert set(E.PER_CLIP_COLS) >= {"clip", "valid", "success", "flag", *S.ERROR_METRICS, *S.TORQUE_METRICS}
 
 
+def test_a_failed_run_is_reported_and_retried(tmp_path):
+    """A run whose trainer fails (here a clip that is no npz file) is listed at the end with the last lines of its
+    log (exit 1); `plan` says failed; the same `run` command tries it again."""
+    bad = tmp_path / "broken.npz"
+    bad.write_bytes(b"not a zip file")
+    argv = ["run", "--root", str(tmp_path / "s"), "--variants", "nominal", "--seeds", "1", "--motions", str(bad),
+            "--iterations", "2", *TINY]
+    r = subprocess.run([sys.executable, STUDY, *argv], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "nominal-s1 FAILED (exit 1), the last lines of" in r.stdout and f"error: {bad}: cannot read" in r.stdout
+    assert "run it again to retry the failed runs" in r.stdout
+    plan = subprocess.run([sys.executable, STUDY, "plan", *argv[1:]], cwd=ROOT, capture_output=True, text=True)
+    assert re.search(r"^nominal-s1\s+failed \(exit 1\) at iteration 0 of 2", plan.stdout, re.M), plan.stdout
+
+
+def test_table_arithmetic():
+    """Seeds averaged per motion before the mean and std over motions; changes relative to the first row; bold
+    lowest; the per-seed signs of the trends check; Holm over the paired tests (as yahmp_eval.py's holm)."""
+    def clips(values):  # per_clip.csv rows of two motions with e_q = values
+        return {c: {"clip": c, "valid": "True", "success": "True", "flag": "", **{k: "1.0" for k in
+                    S.ERROR_METRICS + S.TORQUE_METRICS}, "e_q": str(v)} for c, v in zip(("a", "b"), values)}
+    nominal = S.Row("nominal", "Nominal", {1: clips([1.0, 3.0]), 2: clips([3.0, 5.0])})
+    better = S.Row("x", "X", {1: clips([0.5, 2.5]), 2: clips([3.5, 5.5])})  # seed 1 lower, seed 2 higher
+    t = S.metric_table([nominal, better], ["e_q"])
+    assert t[0]["e_q"]["mean"] == 3.0 and t[0]["e_q"]["std"] == 1.0  # motions a = 2, b = 4
+    assert t[1]["e_q"]["mean"] == 3.0 and t[1]["e_q"]["rel"] == 0.0 and t[0]["e_q"]["bold"] and t[1]["e_q"]["bold"]
+    s1 = S.metric_table([nominal, better], ["e_q"], seed=1)
+    assert s1[1]["e_q"]["rel"] == pytest.approx(-0.25) and s1[1]["e_q"]["bold"] and not s1[0]["e_q"]["bold"]
+    tr = S.trends([nominal, better], [1, 2])[0]
+    assert tr["e_q"]["rel"] == pytest.approx([-0.25, 0.125]) and not tr["e_q"]["consistent"]
+    assert tr["e_base_p"]["rel"] == [0.0, 0.0] and tr["e_base_p"]["consistent"]
+    assert "**3.000 ± 1.000** (+0%)" in S.render_table(t, ["e_q"], False)[3]
+    for p in ([0.01, 0.04, 0.03, 0.5], [], list(np.random.default_rng(0).uniform(0, 0.2, 9))):
+        assert S.holm(p) == E.holm(p)
+
+
 def doc_commands() -> list[list[str]]:
     """The commands (words) of the fenced bash blocks of docs/study.md, then the study commands of README.md."""
     out = []
@@ -261,26 +297,26 @@ def test_local_study_stops_continues_and_tabulates(tmp_path):
     p = subprocess.Popen([sys.executable, STUDY, *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                          text=True)
     stiff_log = root / "stiff-s1" / "train.log"
-    wait_for(lambda: log_has(stiff_log, r"^it\s+1/4 "), 400, "the second run's first iteration")
+    wait_for(lambda: log_has(stiff_log, r"^it\s+1/10 "), 400, "the second run's first iteration")
     p.send_signal(signal.SIGINT)
     out = p.communicate(timeout=200)[0]
     assert p.returncode == 130, out
     assert "stopped (signal 2): every run checkpointed; continue with:" in out and "Traceback" not in out, out
     nominal_ck = root / "nominal-s1" / "checkpoint.pt"
-    assert iteration(nominal_ck) == 4
+    assert iteration(nominal_ck) == 10
     k = iteration(root / "stiff-s1" / "checkpoint.pt")
-    assert 1 <= k < 4 and (root / "stiff-s1" / "exit_status").read_text().strip() == "130"
+    assert 1 <= k < 10 and (root / "stiff-s1" / "exit_status").read_text().strip() == "130"
     plan = subprocess.run([sys.executable, STUDY, "plan", *argv[1:]], cwd=ROOT, capture_output=True, text=True)
-    assert re.search(r"^nominal-s1\s+done \(4 of 4\)", plan.stdout, re.M), plan.stdout
-    assert re.search(rf"^stiff-s1\s+iteration {k} of 4", plan.stdout, re.M), plan.stdout
+    assert re.search(r"^nominal-s1\s+done \(10 of 10\)", plan.stdout, re.M), plan.stdout
+    assert re.search(rf"^stiff-s1\s+iteration {k} of 10", plan.stdout, re.M), plan.stdout
     mtime = nominal_ck.stat().st_mtime_ns
     again = subprocess.run([sys.executable, STUDY, *argv], cwd=ROOT, capture_output=True, text=True, timeout=400)
     assert again.returncode == 0, again.stdout + again.stderr
-    assert "nominal-s1: done (4 of 4), skipped" in again.stdout and "1 of 2 runs to train" in again.stdout
+    assert "nominal-s1: done (10 of 10), skipped" in again.stdout and "1 of 2 runs to train" in again.stdout
     assert nominal_ck.stat().st_mtime_ns == mtime
     assert (root / "nominal-s1" / "train.log").read_text().count("==== yahmp_study.py") == 1
     assert log_has(stiff_log, rf"^resumed \S+stiff-s1/checkpoint.pt at iteration {k}$")
-    assert iteration(root / "stiff-s1" / "checkpoint.pt") == 4 and "2 of 2 runs done" in again.stdout
+    assert iteration(root / "stiff-s1" / "checkpoint.pt") == 10 and "2 of 2 runs done" in again.stdout
     t_run = time.time() - t0
 
     clips = table[table.index("--motions") + 1]
@@ -313,7 +349,22 @@ def test_local_study_stops_continues_and_tabulates(tmp_path):
                 assert float(ours[label][f"{k}_rel"]) == pytest.approx(float(theirs[name][f"{k}_rel"]), rel=1e-9)
     r2 = subprocess.run([sys.executable, STUDY, *table], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r2.returncode == 0 and r2.stdout.count("evaluation reused") == 2, r2.stdout + r2.stderr
-    print(f"run, stop, continue: {t_run:.0f} s; tables: {time.time() - t0 - t_run:.0f} s")
+    t_table = time.time() - t0 - t_run
+    # the study grown by a second seed: the first seed's runs are skipped, the tables gain the per-seed ones and the
+    # trends check
+    i = argv.index("--seeds")
+    two = [*argv[:i + 1], "1", "2", *argv[i + 2:]]
+    r3 = subprocess.run([sys.executable, STUDY, *two], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert r3.returncode == 0 and "2 of 4 runs to train" in r3.stdout and "4 of 4 runs done" in r3.stdout, r3.stdout
+    assert nominal_ck.stat().st_mtime_ns == mtime
+    r4 = subprocess.run([sys.executable, STUDY, *table], cwd=ROOT, capture_output=True, text=True, timeout=400)
+    assert r4.returncode == 0 and r4.stdout.count("evaluation reused") == 2, r4.stdout + r4.stderr
+    md = (res / "ablation.md").read_text()
+    assert "## Seed 1 only" in md and "## Seed 2 only" in md
+    trends = (res / "trends.md").read_text()
+    assert re.search(r"^\| Stiffer fixed-scale \| [+-]\d+% / [+-]\d+% (yes|no) \|", trends, re.M), trends
+    print(f"run, stop, continue: {t_run:.0f} s; tables: {t_table:.0f} s; a second seed and its tables: "
+          f"{time.time() - t0 - t_run - t_table:.0f} s")
 
 
 # ------------------------------------------------------------------------------------------------ slow: SLURM
@@ -419,16 +470,16 @@ def test_slurm_array_survives_requeue_and_time_limit(local_slurm, tmp_path):
                                 if not re.match(r"#SBATCH --(gres|mem|cpus-per-task|time)=", ln)))
     root = tmp_path / "study"
     argv = ["--root", str(root), "--variants", "nominal", "teacher-student", "--seeds", "1", "--motions", TRAIN_CLIP,
-            "--iterations", "4", *TINY]
+            "--iterations", "8", *TINY]
     t0 = time.time()
     r = subprocess.run([sys.executable, STUDY, "slurm", "--template", str(template), *argv], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     job = re.search(r"as job (\d+) \(2 tasks\)", r.stdout).group(1)
     nominal, ts = root / "nominal-s1", root / "teacher-student-s1"
-    wait_for(lambda: log_has(nominal / "train.log", r"^it\s+2/4 "), 400, "nominal's iteration 2")
+    wait_for(lambda: log_has(nominal / "train.log", r"^it\s+2/8 "), 400, "nominal's iteration 2")
     subprocess.run(["scontrol", "requeue", f"{job}_0"], env=env, check=True)
-    wait_for(lambda: log_has(ts / "train.log", r"^\[teacher\] it\s+2/4 "), 400, "the teacher's iteration 2")
+    wait_for(lambda: log_has(ts / "train.log", r"^\[teacher\] it\s+2/8 "), 400, "the teacher's iteration 2")
     subprocess.run(["scancel", "--batch", "--signal=USR1", f"{job}_1"], env=env, check=True)
     release_when_pending(env, f"{job}_0")
     release_when_pending(env, f"{job}_1")
@@ -437,11 +488,11 @@ def test_slurm_array_survives_requeue_and_time_limit(local_slurm, tmp_path):
         log = (run / "train.log").read_text()
         assert "restart 0" in log and "restart 1" in log, log
         m = re.search(r"^(?:\[teacher\] )?resumed \S+ at iteration (\d+)$", log, re.M)
-        assert m and int(m.group(1)) >= 2, log
-        assert iteration(ck) == 4 and (run / "exit_status").read_text().strip() == "0"
+        assert m and 2 <= int(m.group(1)) < 8, log
+        assert iteration(ck) == 8 and (run / "exit_status").read_text().strip() == "0"
     assert "time limit near" in (root / "slurm" / f"{job}_1.out").read_text()
     plan = subprocess.run([sys.executable, STUDY, "plan", *argv], cwd=ROOT, capture_output=True, text=True)
-    assert "2 runs: 2 done" in plan.stdout and "done (student 4 of 4)" in plan.stdout, plan.stdout
+    assert "2 runs: 2 done" in plan.stdout and "done (student 8 of 8)" in plan.stdout, plan.stdout
     t_slurm = time.time() - t0
     clips = short_clips(tmp_path / "test_clips", names=("squat_slow",))
     r = subprocess.run([sys.executable, STUDY, "table", "--root", str(root), "--motions", str(clips)], cwd=ROOT,
