@@ -759,7 +759,7 @@ def table_rows(cmd: Table) -> tuple[list[Row], list[str]]:
         fail("table needs --motions TEST (the test clips, e.g. data/test.txt of yahmp_motions.py split)")
     records = sorted((r for d in (sorted(root.iterdir()) if root.is_dir() else []) if (r := read_record(d))),
                      key=lambda r: (list(VARIANTS).index(r["variant"]) if r["variant"] in VARIANTS else len(VARIANTS),
-                                    r["seed"]))
+                                    r["variant"], r["seed"]))  # the paper's order, then the custom variants
     runs = [StudyRun(r["name"], r["variant"], r["label"], r["seed"], r["script"], r["args"], root / r["name"],
                      r["motions"], r["iterations"], r["design"]) for r in records]
     resolve = trainer_module(PPO).resolve_motion_paths
@@ -784,7 +784,8 @@ def table_rows(cmd: Table) -> tuple[list[Row], list[str]]:
     rows: dict[str, Row] = {}
     for r, s, ck in chosen:
         folder = evaluate(r.name, "ckpt", ck, test, clips_key, cmd, out)
-        label = r.label + ("" if s.kind == "done" else f" (it {s.iteration}/{r.iterations})")
+        label = r.label + ("" if s.kind == "done" else f" ({s.stage + ' ' if s.stage else ''}it {s.iteration}/"
+                                                        f"{r.iterations})")
         row = rows.setdefault(r.variant, Row(r.variant, label, {}, r.design["actuation"]))
         if s.kind != "done" and "(it" not in row.label:
             row.label = label

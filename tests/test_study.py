@@ -286,9 +286,10 @@ def test_local_study_stops_continues_and_tabulates(tmp_path):
     """docs/study.md's tiny CPU study, its two commands as written there (in a temporary --root). `run` (one
     worker): Ctrl-C while the second run trains stops it cleanly (130, how to continue); the same command again
     skips the finished run (not started again: one attempt in its log, its checkpoint untouched) and continues the
-    stopped one from its checkpoint to the target. `table` evaluates both on a held-out clip: the ablation and
-    torque tables, box plots, tests, equal to yahmp_eval.py's own table of the two checkpoints; a second `table`
-    reuses the evaluations."""
+    stopped one from its checkpoint to the target. `table --partial` before that shows the stopped run at its
+    iteration; `table` evaluates both on a held-out clip: the ablation and torque tables, box plots, tests, equal to
+    yahmp_eval.py's own table of the two checkpoints; a second `table` reuses the evaluations; a second seed adds
+    the per-seed tables and the trends check."""
     root = tmp_path / "tiny_study"
     tiny = [w for w in doc_commands() if "runs/tiny_study" in w]  # docs/study.md's CPU study, as written there
     assert [w[2] for w in tiny] == ["run", "table"]
@@ -309,6 +310,11 @@ def test_local_study_stops_continues_and_tabulates(tmp_path):
     plan = subprocess.run([sys.executable, STUDY, "plan", *argv[1:]], cwd=ROOT, capture_output=True, text=True)
     assert re.search(r"^nominal-s1\s+done \(10 of 10\)", plan.stdout, re.M), plan.stdout
     assert re.search(rf"^stiff-s1\s+iteration {k} of 10", plan.stdout, re.M), plan.stdout
+    clips = table[table.index("--motions") + 1]
+    partial = subprocess.run([sys.executable, STUDY, *table, "--partial"], cwd=ROOT, capture_output=True, text=True,
+                             timeout=400)  # the stopped run at its latest checkpoint
+    assert partial.returncode == 0, partial.stdout + partial.stderr
+    assert f"| Stiffer fixed-scale (it {k}/10) |" in (root / "results" / "ablation.md").read_text()
     mtime = nominal_ck.stat().st_mtime_ns
     again = subprocess.run([sys.executable, STUDY, *argv], cwd=ROOT, capture_output=True, text=True, timeout=400)
     assert again.returncode == 0, again.stdout + again.stderr
@@ -319,9 +325,8 @@ def test_local_study_stops_continues_and_tabulates(tmp_path):
     assert iteration(root / "stiff-s1" / "checkpoint.pt") == 10 and "2 of 2 runs done" in again.stdout
     t_run = time.time() - t0
 
-    clips = table[table.index("--motions") + 1]
     r = subprocess.run([sys.executable, STUDY, *table], cwd=ROOT, capture_output=True, text=True, timeout=400)
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.returncode == 0 and "nominal-s1: evaluation reused" in r.stdout, r.stdout + r.stderr
     res = root / "results"
     for f in ("ablation.md", "ablation.tex", "ablation.csv", "torque.md", "torque.tex", "box_plots.png",
               "box_plots.pdf", "wilcoxon.csv", "summary.json"):
