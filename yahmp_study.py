@@ -30,6 +30,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -101,8 +102,59 @@ class Table:
     """yahmp_eval.py --sim (default: warp on a GPU, else mujoco)"""
 
 
-COMMANDS = Union[Annotated[Plan, tyro.conf.subcommand("plan")], Annotated[Run, tyro.conf.subcommand("run")],
-                 Annotated[Slurm, tyro.conf.subcommand("slurm")], Annotated[Table, tyro.conf.subcommand("table")]]
+COMMANDS = {"plan": Plan, "run": Run, "slurm": Slurm, "table": Table}
+
+
+def parse(argv: list[str]) -> tuple:
+    """(the subcommand's dataclass, the flags it does not know: trainer flags, passed to every run)."""
+    cli = Union[tuple(Annotated[c, tyro.conf.subcommand(n)] for n, c in COMMANDS.items())]
+    return tyro.cli(cli, args=argv, return_unknown_args=True, description=__doc__)
+
+
+def validate(cmd):
+    """The study's own flags checked before any work, each refusal one line naming its flag (tests/test_flags.py);
+    the trainer flags and the variants' commands go through the trainers' own parsers (study_runs)."""
+    if isinstance(cmd, Table):
+        if cmd.motions is None:
+            fail("table needs --motions TEST (the test clips, e.g. data/test.txt of yahmp_motions.py split)")
+        trainer_module(PPO).resolve_motion_paths(cmd.motions)
+        if not Path(cmd.root).is_dir():
+            fail(f"--root {cmd.root}: no such study folder")
+        check_writable(Path(cmd.root) / "results", "--root")
+        for flag, paths in (("--onnx", cmd.onnx), ("--twist2", cmd.twist2)):
+            for p in paths:
+                if not Path(p).is_file():
+                    fail(f"{flag} {p}: no such policy file")
+        return
+    for seed in cmd.seeds:
+        if not 0 <= seed <= 2**31 - 1:
+            fail(f"--seeds {seed}: out of range [0, 2147483647] (the trainers' --seed)")
+    if not cmd.seeds or len(set(cmd.seeds)) != len(cmd.seeds):
+        fail(f"--seeds {' '.join(map(str, cmd.seeds))}: give distinct seeds")
+    names = [parse_variant(v)[0] for v in cmd.variants]
+    if not names or len(set(names)) != len(names):
+        fail(f"--variants {' '.join(cmd.variants)}: give distinct variants")
+    trainer_module(PPO).resolve_motion_paths(cmd.motions)  # one-line error where there are none
+    check_writable(Path(cmd.root), "--root")
+    if isinstance(cmd, Run) and cmd.workers is not None and cmd.workers < 1:
+        fail(f"--workers {cmd.workers}: must be >= 1")
+    if isinstance(cmd, Slurm) and not Path(cmd.template).is_file():
+        fail(f"--template {cmd.template}: no such file (tools/study.sbatch, or your copy of it)")
+
+
+def check_writable(folder: Path, flag: str):
+    """A file can be made in `folder` (existing or to be made): a probe in its nearest existing ancestor."""
+    base = folder.absolute()
+    while not base.exists():
+        base = base.parent
+    if not base.is_dir():
+        fail(f"{flag} {folder}: {base} is not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".yahmp-probe-", dir=base)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        fail(f"{flag} {folder}: cannot write there ({e.strerror or e})")
 
 
 # ======================================================================================================
@@ -247,29 +299,25 @@ def python_command() -> str:
 
 
 def study_runs(study: Study, extra: list[str]) -> list[StudyRun]:
-    """Every variant x seed, each command checked by its trainer's parser; the training clips checked to exist."""
+    """Every variant x seed, each exact command (with its --resume) checked by its trainer's parser and validate();
+    each run directory checked to be this study's or empty."""
     check_flags(extra, "trainer flags", design_ok=False)
-    if not study.seeds or len(set(study.seeds)) != len(study.seeds):
-        fail(f"--seeds: give distinct seeds (got {list(study.seeds)})")
-    variants = [parse_variant(v) for v in study.variants]
-    names = [v[0] for v in variants]
-    if not names or len(set(names)) != len(names):
-        fail(f"--variants: give distinct variants (got {names})")
     root = Path(study.root)
     runs = []
-    for name, label, script, flags in variants:
+    for name, label, script, flags in (parse_variant(v) for v in study.variants):
         for seed in study.seeds:
-            args = [*flags, "--seed", str(seed), "--motions", study.motions, *extra]
-            parsed = parse_trainer_args(script, args, f"variant {name}")
-            runs.append(StudyRun(f"{name}-s{seed}", name, label, seed, script, args, root / f"{name}-s{seed}",
-                                 study.motions, parsed.iterations, {k: getattr(parsed, k) for k in DESIGN_FLAGS}))
-    trainer_module(PPO).resolve_motion_paths(study.motions)  # one-line error where there are none
+            args, run_dir = [*flags, "--seed", str(seed), "--motions", study.motions, *extra], root / f"{name}-s{seed}"
+            parsed = parse_trainer_args(script, [*args, "--resume", str(run_dir)], f"variant {name}")
+            runs.append(StudyRun(f"{name}-s{seed}", name, label, seed, script, args, run_dir, study.motions,
+                                 parsed.iterations, {k: getattr(parsed, k) for k in DESIGN_FLAGS}))
     for r in runs:
         check_run_dir(r)
     return runs
 
 
-RESUME_SETTINGS = ("--iterations", "--device", "--sim", "--save-every", "--log-every")  # a resume takes them anew
+# what a resume takes from the command line (the trainers' RESUME_USES, and --iterations): no new run
+RESUME_SETTINGS = ("--iterations", "--device", "--sim", "--save-every", "--log-every")
+RESUME_SWITCHES = ("--cuda-graphs", "--no-cuda-graphs")
 
 
 def identity(record: dict) -> tuple:
@@ -281,7 +329,7 @@ def identity(record: dict) -> tuple:
             skip = False
         elif a in RESUME_SETTINGS:
             skip = True
-        elif a.split("=", 1)[0] not in RESUME_SETTINGS:
+        elif a.split("=", 1)[0] not in RESUME_SETTINGS and a not in RESUME_SWITCHES:
             out.append(a)
     return record["script"], tuple(out)
 
@@ -516,8 +564,6 @@ def run_local(cmd: Run, runs: list[StudyRun], argv: list[str]) -> int:
             print(f"{r.name}: {states[r.name].text}, skipped")
     gpus = visible_gpus()
     workers = cmd.workers if cmd.workers is not None else max(len(gpus), 1)
-    if workers < 1:
-        fail(f"--workers must be >= 1 (got {workers})")
     print(f"{len(todo)} of {len(runs)} runs to train, {workers} at a time "
           f"({'on GPUs ' + ','.join(gpus) if gpus else 'on the CPU'}); logs: <run dir>/train.log", flush=True)
     stop = {"signum": 0}
@@ -755,8 +801,6 @@ def read_per_clip(folder: Path) -> dict:
 def table_rows(cmd: Table) -> tuple[list[Row], list[str]]:
     """The rows to tabulate (finished runs by variant, nominal first, then the released policies), each evaluated."""
     root = Path(cmd.root)
-    if cmd.motions is None:
-        fail("table needs --motions TEST (the test clips, e.g. data/test.txt of yahmp_motions.py split)")
     records = sorted((r for d in (sorted(root.iterdir()) if root.is_dir() else []) if (r := read_record(d))),
                      key=lambda r: (list(VARIANTS).index(r["variant"]) if r["variant"] in VARIANTS else len(VARIANTS),
                                     r["variant"], r["seed"]))  # the paper's order, then the custom variants
@@ -765,9 +809,6 @@ def table_rows(cmd: Table) -> tuple[list[Row], list[str]]:
     resolve = trainer_module(PPO).resolve_motion_paths
     test = resolve(cmd.motions)
     check_overlap(test, {r.name: resolve(r.motions) for r in runs}, cmd.motions)
-    for p in [*cmd.onnx, *cmd.twist2]:
-        if not Path(p).is_file():
-            fail(f"{p}: no such policy file")
     chosen, notes = [], []
     for r in runs:
         s = run_state(r)
@@ -1003,7 +1044,8 @@ def run_table(cmd: Table) -> int:
 # ======================================================================================================
 def main(argv: Optional[list[str]] = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    cmd, extra = tyro.cli(COMMANDS, args=argv, return_unknown_args=True, description=__doc__)
+    cmd, extra = parse(argv)
+    validate(cmd)
     if isinstance(cmd, Table):
         if extra:
             fail(f"table: unknown flag(s) {' '.join(extra)}")

@@ -93,6 +93,9 @@ ACCEPTED = {
     "distance": {"huge": "the camera that far away"},
     "azimuth": {"zero": "an azimuth of 0 degrees", "negative": "an azimuth of -1 degree"},
     "elevation": {"zero": "level", "negative": "1 degree from above"},
+    # yahmp_study.py
+    "study:seeds": {"zero": "seed 0 (the trainers' --seed 0)"},
+    "study.run:workers": {"huge": "every run at once"},
 }
 
 # ------------------------------------------------------------------------------------------------ paths
@@ -115,6 +118,7 @@ PATH_FIELDS = {  # field (or "script:field") -> kind
     "categories": "input file", "curves": "input folder", "clip": "input file",
     "eval:out": "eval out", "motions:out": "output folder", "motions.render:out": "output file",
     "log": "output file", "sim_log": "output file",
+    "study:root": "output folder", "study.table:root": "input folder", "template": "input file",
 }
 STRING_FIELDS = {  # str fields that are not paths -> why the walk leaves them to their own tests
     "device": "a device name: resolve_device refuses others in one line (test_device)",
@@ -132,6 +136,7 @@ STRING_FIELDS = {  # str fields that are not paths -> why the walk leaves them t
     "wandb_project_name": "a W&B name: validate_watch refuses an empty, overlong or /\\#?%: one (test_watch)",
     "wandb_entity": "a W&B name: validate_watch refuses an empty, overlong or /\\#?%: one (test_watch)",
     "sim_bad_crc": "T0-T1 windows of wrong CRCs (test_deploy_ros)",
+    "variants": "variant names or name=flags: parse_variant and the trainers' parsers refuse others (test_study)",
 }
 
 # a valid command line of each script (field -> value), the trial replaces one field
@@ -142,6 +147,8 @@ BASE = {
     "yahmp_motions.convert": {"src": CLIP, "out": "{tmp}/converted"}, "yahmp_motions.info": {"path": CLIP},
     "yahmp_motions.split": {"path": str(ROOT / "assets" / "motions")}, "yahmp_motions.synth": {"out": "{tmp}/synth"},
     "yahmp_motions.view": {"clip": CLIP}, "yahmp_motions.render": {"clip": CLIP, "out": "{tmp}/video.mp4"},
+    **{f"yahmp_study.{sub}": {"motions": CLIP, "root": "{tmp}/study"} for sub in ("plan", "run", "slurm")},
+    "yahmp_study.table": {"motions": CLIP, "root": "{tmp}"},
 }
 
 

@@ -50,6 +50,7 @@ NOT_RUN = {  # command (prefix) of a page -> why it is neither run nor parsed he
     ".venv/bin/python -m pytest -q tests": "the test suite that runs this test",
     "python yahmp_study.py": "the study (tests/test_study.py checks the README's and docs/study.md's study commands "
                              "and runs its subcommands on tiny studies)",
+    "cp tools/study.sbatch": "copies the study's sbatch template (tests/test_study.py runs docs/study.md's commands)",
     "bash tools/gpu_check.sh": "measures a GPU machine (tests/test_gpu_check.py runs it at tiny sizes on the CPU)",
     "source /opt/ros/jazzy/setup.bash": "ROS 2 set-up of the robot laptop (not a script of this repo)",
     "source ~/unitree_ros2/cyclonedds_ws/install/setup.bash": "ROS 2 set-up of the robot laptop",

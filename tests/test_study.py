@@ -66,7 +66,7 @@ def short_clips(folder: Path, names=("squat_slow", "wave_left"), frames: int = 5
 
 def record_runs(root: Path, argv: list[str]) -> list:
     """The runs of a study with their study_run.json written, as `run` and `slurm` write it before starting them."""
-    cmd, extra = S.tyro.cli(S.COMMANDS, args=["plan", "--root", str(root), *argv], return_unknown_args=True)
+    cmd, extra = S.parse(["plan", "--root", str(root), *argv])
     runs = S.study_runs(cmd, extra)
     for r in runs:
         r.run_dir.mkdir(parents=True, exist_ok=True)
@@ -111,7 +111,7 @@ def test_bad_input_is_one_line(tmp_path):
     msg = refusal(["plan", "--root", str(root), "--variants", "x=--histroy 3"])  # the trainer's own parser
     assert "variant x" in msg and "yahmp_ppo.py refuses" in msg and "--histroy" in msg
     msg = refusal(["run", "--root", str(root), "--variants", "x=--history 2"])  # the trainer's own validate()
-    assert "variant x" in msg and "--history must be 0 or >= 4" in msg
+    assert "variant x" in msg and "--history 2: must be >= 4" in msg
     msg = refusal(["plan", "--root", str(root), "--variants", "ts=yahmp_teacher_student.py --actuation soft"])
     assert "variant ts" in msg and "yahmp_teacher_student.py refuses" in msg and "'soft'" in msg
     assert "--seed is not for a study run" in refusal(["plan", "--root", str(root), "--seed", "3"])
@@ -250,11 +250,12 @@ def test_doc_commands_work(tmp_path, monkeypatch, capsys):
         if words[1] == "yahmp_motions.py":
             assert M.main(words[2:]) == 0
             continue
-        cmd, extra = S.tyro.cli(S.COMMANDS, args=words[2:], return_unknown_args=True)
+        cmd, extra = S.parse(words[2:])
         seen.add(words[2])
-        if isinstance(cmd, S.Table):
+        if isinstance(cmd, S.Table):  # (its --root holds no study here)
             assert not extra and Path(cmd.motions).exists(), words
             continue
+        S.validate(cmd)
         runs = S.study_runs(cmd, extra)
         assert runs and all(r.command()[-1] == str(r.run_dir) for r in runs)
         if isinstance(cmd, S.Slurm):
