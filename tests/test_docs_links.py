@@ -12,7 +12,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "FORMATS.md"]  # FORMATS.md links them too
 # pages written on another branch, which the README links already: absent here is allowed (said in a warning),
 # present they are checked like every other target
-PENDING = {"docs/study.md"}
+PENDING: set[str] = set()
 LINK = re.compile(r"(!?)\[((?:[^\[\]]|\[[^\[\]]*\])*)\]\(\s*<?([^()\s>]+)>?(?:\s+\"[^\"]*\")?\s*\)")
 
 
