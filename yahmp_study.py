@@ -16,6 +16,7 @@ parsers before anything starts.
 """
 import contextlib
 import csv
+import dataclasses
 import datetime
 import fcntl
 import hashlib
@@ -315,23 +316,13 @@ def study_runs(study: Study, extra: list[str]) -> list[StudyRun]:
     return runs
 
 
-# what a resume takes from the command line (the trainers' RESUME_USES, and --iterations): no new run
-RESUME_SETTINGS = ("--iterations", "--device", "--sim", "--save-every", "--log-every")
-RESUME_SWITCHES = ("--cuda-graphs", "--no-cuda-graphs")
-
-
 def identity(record: dict) -> tuple:
-    """What makes two runs the same run: the trainer and its arguments, less the settings a resume takes from the
-    command line (the trainers' own rule: a study may go longer, or continue on another device)."""
-    args, out, skip = record["args"], [], False
-    for a in args:
-        if skip:
-            skip = False
-        elif a in RESUME_SETTINGS:
-            skip = True
-        elif a.split("=", 1)[0] not in RESUME_SETTINGS and a not in RESUME_SWITCHES:
-            out.append(a)
-    return record["script"], tuple(out)
+    """What makes two runs the same run: the trainer and the configuration its parser makes of the arguments, less
+    what a resume takes from the command line (the trainer's RESUME_USES, and --iterations: a study may go longer,
+    or continue on another device or with --track)."""
+    mod = trainer_module(record["script"])
+    args = dataclasses.asdict(parse_trainer_args(record["script"], record["args"], f"run {record['name']}"))
+    return record["script"], {k: v for k, v in args.items() if k not in (*mod.RESUME_USES, "iterations")}
 
 
 def read_record(run_dir: Path) -> Optional[dict]:
@@ -355,8 +346,13 @@ def check_run_dir(run: StudyRun):
             fail(f"{d} holds files that yahmp_study.py did not start (no study_run.json): use another --root, "
                  "or move that folder")
         return
-    if identity(rec) != identity(run.record()):
-        fail(f"{d} holds another study's run ({rec.get('command', rec.get('args'))}); this study's is "
+    try:
+        same = identity(rec) == identity(run.record())
+    except SystemExit as e:  # a record whose arguments the trainer no longer takes
+        same = str(e.code)
+    if same is not True:
+        why = "" if same is False else f" ({same.removeprefix('error: ')})"
+        fail(f"{d} holds another study's run (`{rec.get('command', rec.get('args'))}`){why}; this study's is "
              f"`{shlex.join(run.command())}`: use another --root, or move that folder")
 
 
