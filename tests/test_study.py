@@ -124,7 +124,7 @@ def test_bad_input_is_one_line(tmp_path):
     msg = refusal(["plan", "--root", str(root), "--variants", "nominal", "--seeds", "1", "--num-envs", "16"])
     assert f"{root / 'nominal-s1'} holds another study's run" in msg and "--num-envs 8" in msg
     S.main(["plan", "--root", str(root), "--variants", "nominal", "--seeds", "1", "--num-envs", "8",
-            "--iterations", "5"])  # a longer study is the same run
+            "--iterations", "5", "--save-every", "7", "--device", "cpu"])  # longer, elsewhere: the same run
     (root / "stiff-s1").mkdir()
     (root / "stiff-s1" / "checkpoint.pt").write_bytes(b"")
     msg = refusal(["run", "--root", str(root), "--variants", "stiff", "--seeds", "1"])
