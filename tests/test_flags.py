@@ -1,4 +1,4 @@
-"""Every flag of every script (issue 29): each `yahmp_*.py` at the top level, found by glob (a new script is walked
+"""Every flag of every script: each `yahmp_*.py` at the top level, found by glob (a new script is walked
 as soon as it lands), has its tyro dataclass (`Args`, or the subcommands of `COMMANDS`) and a `validate()` that
 checks a command line before any work. For every numeric field the walk tries 0, -1, NaN and a huge value (1e30;
 10^30 for an int); for every path field a missing path, a file where a folder is expected, a folder where a file

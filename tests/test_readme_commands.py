@@ -79,6 +79,7 @@ BENCHMARK_TINY = {"yahmp_ppo.py": ["--benchmark-iterations", "1", "--benchmark-e
                   "yahmp_teacher_student.py": ["--benchmark-iterations", "1"]}
 RUN_DIRS = {"python yahmp_ppo.py": "runs/nominal",  # the checkpoints the later commands name
             "python yahmp_ppo.py --no-residual --history 20": "runs/nores"}
+RUN_ENV = {"WANDB_MODE=offline"}  # leading assignments a command may have: the run sets them for every command
 DROPPED = {"--viewer": "needs a display"}  # flags left out of the run, with the reason
 
 
@@ -144,6 +145,8 @@ def classify(cmd: str) -> tuple[str, str]:
     if cmd in CHECKED:
         return "checked", str(CHECKED[cmd])
     words = command_words(cmd)
+    while words and words[0] in RUN_ENV:  # a leading VAR=value the run below sets for every command
+        words = words[1:]
     if words[0] == "torchrun":
         return "parse", "several processes (tests/test_ppo.py runs 2 gloo ranks on the CPU)"
     script = next((w for w in words if w.startswith("yahmp_")), None)
