@@ -30,6 +30,7 @@ import random
 import secrets
 import shlex
 import signal
+import sys
 import tempfile
 import threading
 import time
@@ -2509,6 +2510,8 @@ class StopSignals:
         return self
 
     def __exit__(self, *exc):
+        if self.signum is not None:  # stopping: a repeat that comes while the process exits is the same request
+            return
         for s, handler in self.previous.items():
             signal.signal(s, handler)
         self.previous = {}
@@ -2665,19 +2668,39 @@ RESUME_USES = ("resume", "device", "sim", "cuda_graphs", "run_dir", "overwrite",
                "benchmark_profile")
 
 
+TYPED_FLAGS: Optional[frozenset] = None  # the fields named on the command line (typed_fields); None: not parsed
+
+
+def typed_fields(argv: list[str]) -> frozenset:
+    """The Args fields that the command line names (`--num-envs 8192`, `--num-envs=8192`, `--no-residual`), so that
+    a resume tells a flag typed with its default value from a flag left out."""
+    names = {f.name for f in dataclasses.fields(Args)}
+    typed = set()
+    for word in argv:
+        name = word[2:].split("=", 1)[0].replace("-", "_") if word.startswith("--") else ""
+        if name in names:
+            typed.add(name)
+        elif name.startswith("no_") and name[3:] in names:  # a boolean's negation, as tyro writes it
+            typed.add(name[3:])
+    return frozenset(typed)
+
+
 def resume_flags(args, saved: dict):
     """--resume: args take the checkpoint's configuration `saved`, but for RESUME_USES and a given --iterations.
     A flag given with another value than the checkpoint's is refused (the resumed run would not use it: drop it, or
-    start a new run); one left at its default where the checkpoint's differs is named in one line, "kept from the
-    checkpoint: --motions X, ...". Flags the checkpoint does not record keep the command line's value."""
+    start a new run); one left out where the checkpoint's differs is named in one line, "kept from the checkpoint:
+    --motions X, ...". Given = named on the command line (TYPED_FLAGS, also at its default value), or, where the
+    command line was not parsed (Args built in Python), different from the default. Flags the checkpoint does not
+    record keep the command line's value."""
     kept = []
     for k, v in saved.items():
         if k in RESUME_USES or not hasattr(args, k):
             continue
         given, default, flag = getattr(args, k), getattr(type(args), k), "--" + k.replace("_", "-")
-        if given == v or (k == "iterations" and given != default):  # --iterations N: the run's new total
+        typed = k in TYPED_FLAGS if TYPED_FLAGS is not None else given != default
+        if given == v or (k == "iterations" and typed):  # --iterations N: the run's new total
             continue
-        if given != default:
+        if typed:
             what = "design" if k in DESIGN_FLAGS else "configuration"
             raise SystemExit(f"error: {args.resume}: {flag} {given} differs from the checkpoint's {v}; a resumed run "
                              f"keeps its {what} (drop the flag, or start a new run)")
@@ -2754,8 +2777,11 @@ MAX_ENVS = 2**20  # more simulated robots than any GPU holds (8,192 use a few Gi
 def check_mode_flags(args):
     """A flag the mode of this command line does not read is refused in one line, rather than dropped: with
     --export-onnx every training flag, with --benchmark BENCHMARK_IGNORES (it runs its own iterations and writes no
-    checkpoint), and a --benchmark-* flag without --benchmark. (Flags at their defaults are not looked at.)"""
-    given = [f.name for f in dataclasses.fields(args) if getattr(args, f.name) != f.default and f.name != "device"]
+    checkpoint), and a --benchmark-* flag without --benchmark. A flag counts as given as in resume_flags: typed
+    (TYPED_FLAGS, also at its default value), or, where the command line was not parsed, not at its default."""
+    fields = [f for f in dataclasses.fields(args) if f.name != "device"]
+    given = ([f.name for f in fields if f.name in TYPED_FLAGS] if TYPED_FLAGS is not None else
+             [f.name for f in fields if getattr(args, f.name) != f.default])
     if args.export_onnx:
         unused = [k for k in given if k not in ("export_onnx", "overwrite", "sim")]
         why = "--export-onnx writes the checkpoint's ONNX file and exits"
@@ -3210,6 +3236,7 @@ def main(args: Args, stop: Optional[StopSignals] = None):
 
 if __name__ == "__main__":
     cli = tyro.cli(Args)
+    TYPED_FLAGS = typed_fields(sys.argv[1:])
     outside = ("--export-onnx stopped: its .onnx is written whole or not at all" if cli.export_onnx else
                "--benchmark stopped: benchmark.json and benchmark.md are written at its end (none written)"
                if cli.benchmark else "stopped before the training loop (nothing to save)")

@@ -311,10 +311,10 @@ def test_a_signal_during_the_benchmark_writes_nothing_and_says_so(tmp_path):
 
 
 @pytest.mark.parametrize("mod", [P, TS], ids=["ppo", "teacher_student"])
-def test_benchmark_and_export_refuse_the_flags_they_do_not_read(mod, tmp_path):
+def test_benchmark_and_export_refuse_the_flags_they_do_not_read(mod, tmp_path, monkeypatch):
     """A flag the mode of the command line does not read is refused in one line naming it: --iterations, --save-every,
     --log-every and --resume with --benchmark (its own iterations, no checkpoint), any training flag with
-    --export-onnx, a --benchmark-* flag without --benchmark."""
+    --export-onnx, a --benchmark-* flag without --benchmark; typed on the command line at its default value too."""
     ck = tmp_path / "ck.pt"
     ck.write_bytes(b"x")
     for kw, msg in [({"benchmark": True, "iterations": 5}, "--iterations 5: not used (--benchmark times"),
@@ -326,6 +326,11 @@ def test_benchmark_and_export_refuse_the_flags_they_do_not_read(mod, tmp_path):
         with pytest.raises(SystemExit, match="^error: " + re.escape(msg)):
             mod.validate(mod.Args(**({} if "export_onnx" in kw else {"motions": CLIP}), **kw))
     mod.validate(mod.Args(motions=CLIP, benchmark=True, benchmark_iterations=3, num_envs=4))
+    mod.validate(mod.Args(export_onnx=str(ck), overwrite=True))
+    monkeypatch.setattr(mod, "TYPED_FLAGS", frozenset({"benchmark", "iterations"}))  # `--benchmark --iterations 20000`
+    with pytest.raises(SystemExit, match=f"^error: --iterations {mod.Args.iterations}: not used \\(--benchmark times"):
+        mod.validate(mod.Args(motions=CLIP, benchmark=True))
+    monkeypatch.setattr(mod, "TYPED_FLAGS", frozenset({"export_onnx", "overwrite", "sim", "device"}))
     mod.validate(mod.Args(export_onnx=str(ck), overwrite=True))
 
 
@@ -479,6 +484,31 @@ def test_a_resume_uses_refuses_or_names_every_flag(mod, tmp_path, capsys):
         assert "\n" not in msg and msg.startswith(f"error: {ck}: --{flag} {value} differs from the checkpoint's "
                                                   f"{theirs}; a resumed run keeps"), msg
 
+
+
+@pytest.mark.parametrize("mod", [P, TS], ids=["ppo", "teacher_student"])
+def test_a_flag_typed_with_its_default_value_is_given(mod, tmp_path, monkeypatch, capsys):
+    """From the command line (TYPED_FLAGS, set by the script's entry point): `--num-envs 8192` typed on the resume of a
+    4-env run is refused although 8192 is the default, and `--iterations` typed at its default is the new total;
+    the words are read as tyro writes them (`--a-b V`, `--a-b=V`, `--no-flag`), others ignored."""
+    assert mod.typed_fields(["--num-envs", "8192", "--history=20", "--no-residual", "--unknown", "x", "-h"]) == \
+        {"num_envs", "history", "residual"}
+    extra = {"stage": "teacher"} if mod is TS else {}
+    config = mod.Args(motions=CLIP, num_envs=4, iterations=5, **extra)
+    meta = mod.checkpoint_meta(config) if mod is P else TS.teacher_meta(config)
+    ck = tmp_path / "run" / ("teacher" if mod is TS else "") / "checkpoint.pt"
+    ck.parent.mkdir(parents=True)
+    torch.save({"format": "yahmp-1" if mod is P else TS.TEACHER_FORMAT, "iteration": 1, "env_steps": 32,
+                "config": dataclasses.asdict(config), "meta": meta}, ck)
+    monkeypatch.setattr(mod, "TYPED_FLAGS", frozenset({"num_envs"}))
+    with pytest.raises(SystemExit, match=f"--num-envs {mod.Args.num_envs} differs from the checkpoint's 4"):
+        mod.resume_config(mod.Args(resume=str(ck)))
+    monkeypatch.setattr(mod, "TYPED_FLAGS", frozenset({"iterations"}))
+    args = mod.Args(resume=str(ck))
+    mod.resume_config(args)
+    assert args.iterations == mod.Args.iterations and args.num_envs == 4
+    kept = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "--num-envs 4" in kept and "--iterations" not in kept, kept
 
 # ------------------------------------------------------------------------------------------------ non-finite steps
 def _batch(mod, n=64, seed=0):
