@@ -454,8 +454,14 @@ PartitionName=debug Nodes={host} Default=YES MaxTime=INFINITE State=UP
 
 
 def job_state(env: dict, job: str) -> str:
-    r = subprocess.run(["squeue", "-h", "-j", job, "-o", "%T"], env=env, capture_output=True, text=True)
-    return r.stdout.strip()
+    """The states of job's tasks ("" once it has left the queue); a failed squeue (a busy slurmctld times out) is
+    asked again, never read as an empty queue."""
+    for _ in range(30):
+        r = subprocess.run(["squeue", "-h", "-j", job, "-o", "%T"], env=env, capture_output=True, text=True)
+        if r.returncode == 0:
+            return r.stdout.strip()
+        time.sleep(1)
+    raise AssertionError(f"squeue -j {job} failed 30 times: {r.stderr.strip()}")
 
 
 def release_when_pending(env: dict, job: str):
@@ -469,36 +475,43 @@ def test_slurm_array_survives_requeue_and_time_limit(local_slurm, tmp_path):
     """`slurm` with the shipped template (its GPU, memory, CPU and time lines dropped: the test node has no GPU): an
     array of two runs. Task 0 (nominal) is requeued mid-run with `scontrol requeue` (what a preemption does), task 1
     (teacher-student) gets the batch-shell USR1 that --signal=B:USR1@120 sends before the time limit: it checkpoints
-    and requeues itself. Both resume from their checkpoints and end at the target iteration; `table` reads both."""
+    and requeues itself alone (task 0 runs on). Both resume from their checkpoints and end at the target iteration,
+    each started exactly twice; `table` reads both."""
     env = local_slurm
     template = tmp_path / "study.sbatch"
     template.write_text("".join(ln for ln in (ROOT / "tools" / "study.sbatch").read_text().splitlines(True)
                                 if not re.match(r"#SBATCH --(gres|mem|cpus-per-task|time)=", ln)))
     root = tmp_path / "study"
+    n = 12
     argv = ["--root", str(root), "--variants", "nominal", "teacher-student", "--seeds", "1", "--motions", TRAIN_CLIP,
-            "--iterations", "8", *TINY]
+            "--iterations", str(n), *TINY]
     t0 = time.time()
     r = subprocess.run([sys.executable, STUDY, "slurm", "--template", str(template), *argv], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     job = re.search(r"as job (\d+) \(2 tasks\)", r.stdout).group(1)
     nominal, ts = root / "nominal-s1", root / "teacher-student-s1"
-    wait_for(lambda: log_has(nominal / "train.log", r"^it\s+2/8 "), 400, "nominal's iteration 2")
-    subprocess.run(["scontrol", "requeue", f"{job}_0"], env=env, check=True)
-    wait_for(lambda: log_has(ts / "train.log", r"^\[teacher\] it\s+2/8 "), 400, "the teacher's iteration 2")
+    outs = lambda: "".join(f"\n--- {p.name}\n{p.read_text(errors='replace')}"  # noqa: E731
+                           for p in sorted((root / "slurm").glob("*.out")))
+    wait_for(lambda: log_has(nominal / "train.log", rf"^it\s+2/{n} "), 400, "nominal's iteration 2")
+    wait_for(lambda: log_has(ts / "train.log", rf"^\[teacher\] it\s+2/{n} "), 400, "the teacher's iteration 2")
     subprocess.run(["scancel", "--batch", "--signal=USR1", f"{job}_1"], env=env, check=True)
-    release_when_pending(env, f"{job}_0")
     release_when_pending(env, f"{job}_1")
+    # task 1 requeued itself alone: task 0 runs on (a requeue of $SLURM_JOB_ID, the array's id here, took it too)
+    assert job_state(env, f"{job}_0") == "RUNNING", outs()
+    assert f"requeueing {job}_1\n" in (root / "slurm" / f"{job}_1.out").read_text(), outs()
+    subprocess.run(["scontrol", "requeue", f"{job}_0"], env=env, check=True)
+    release_when_pending(env, f"{job}_0")
     wait_for(lambda: job_state(env, job) == "", 600, "the array to finish", poll=2)
     for run, ck in ((nominal, nominal / "checkpoint.pt"), (ts, ts / "student" / "checkpoint.pt")):
         log = (run / "train.log").read_text()
-        assert "restart 0" in log and "restart 1" in log, log
+        assert re.findall(r"restart (\d+)", log) == ["0", "1"], log + outs()
         m = re.search(r"^(?:\[teacher\] )?resumed \S+ at iteration (\d+)$", log, re.M)
-        assert m and 2 <= int(m.group(1)) < 8, log
-        assert iteration(ck) == 8 and (run / "exit_status").read_text().strip() == "0"
+        assert m and 2 <= int(m.group(1)) < n, log
+        assert iteration(ck) == n and (run / "exit_status").read_text().strip() == "0", log + outs()
     assert "time limit near" in (root / "slurm" / f"{job}_1.out").read_text()
     plan = subprocess.run([sys.executable, STUDY, "plan", *argv], cwd=ROOT, capture_output=True, text=True)
-    assert "2 runs: 2 done" in plan.stdout and "done (student 8 of 8)" in plan.stdout, plan.stdout
+    assert "2 runs: 2 done" in plan.stdout and f"done (student {n} of {n})" in plan.stdout, plan.stdout
     t_slurm = time.time() - t0
     clips = short_clips(tmp_path / "test_clips", names=("squat_slow",))
     r = subprocess.run([sys.executable, STUDY, "table", "--root", str(root), "--motions", str(clips)], cwd=ROOT,

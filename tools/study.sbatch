@@ -45,7 +45,9 @@ while :; do  # a trapped signal interrupts `wait`: wait again until the trainer 
 done
 echo "$rc" > "$RUN_DIR/.exit_status.tmp" && mv "$RUN_DIR/.exit_status.tmp" "$RUN_DIR/exit_status"
 if [ "$requeue" = 1 ]; then
-  echo "time limit near: $RUN_DIR checkpointed (exit $rc), requeueing ${SLURM_JOB_ID}"
-  scontrol requeue "$SLURM_JOB_ID"
+  # this task alone, by its array id: one task's $SLURM_JOB_ID can be the array's own id, which names every task
+  task="${SLURM_ARRAY_JOB_ID}_${SLURM_ARRAY_TASK_ID}"
+  echo "time limit near: $RUN_DIR checkpointed (exit $rc), requeueing $task"
+  scontrol requeue "$task"
 fi
 exit "$rc"
