@@ -1604,10 +1604,14 @@ def main(args: Args, robot=None) -> dict:
                 elif sim is not None:
                     time.sleep(delay)
                 else:  # robot: wait in 5 ms slices, and tick at once (-> damping) when /lowstate goes stale
-                    watch = ctl.mode not in ("wait", "damping") and hasattr(robot, "last_state_time")
+                    # in the states whose tick then damps (the watchdog's); damp_init sends damping already and
+                    # meets a gap at its regular tick: ticking at once there again and again spun this loop
+                    # (SCHED_FIFO: it starved the DDS thread that brings the next state) and ran the grid ahead
+                    watch = ctl.mode in ("approach", "hold", "policy", "end") and hasattr(robot, "last_state_time")
                     while (delay := next_wall - time.monotonic()) > 0:
                         stale_at = robot.last_state_time() + args.stale_ms / 1000.0 if watch else math.inf
                         if time.monotonic() > stale_at:
+                            next_wall = time.monotonic()  # this early tick is the grid's new origin
                             break
                         time.sleep(min(delay, 0.005, max(stale_at - time.monotonic(), 0.0) + 1e-4))
     except KeyboardInterrupt:

@@ -26,15 +26,16 @@ import yahmp_deploy as D  # noqa: E402
 class FakeRosRobot:
     """RosRobot's interface without ROS: a feeder thread stamps a fresh LowState every 2 ms (packing and CRC-ing a
     full message each time, the callback's work) until `stop_at` s after the loop's first read, and marks the
-    messages bad from `bad_from`; read/write/last_state_time/bad_crc_run/n_bad_crc as RosRobot."""
+    messages bad from `bad_from`; no message comes in the `gap` (from, to) s; read/write/last_state_time/bad_crc_run/
+    n_bad_crc as RosRobot."""
 
-    def __init__(self, clip: Path, stop_at=np.inf, bad_from=np.inf, msg=None):
+    def __init__(self, clip: Path, stop_at=np.inf, bad_from=np.inf, msg=None, gap=(np.inf, np.inf)):
         c = np.load(clip)
         self.q = c["joint_pos"][0].astype(np.float32)
         self.quat = c["body_quat_w"][0, 0].astype(np.float32)
         self.msg = msg
         self.t0, self.t_stop = None, None  # the loop's first read, the end of the stream
-        self.stop_at, self.bad_from = stop_at, bad_from
+        self.stop_at, self.bad_from, self.gap = stop_at, bad_from, gap
         self.t_last, self.n_bad_crc, self.bad_crc_run, self.writes = -np.inf, 0, 0, []
         self.lock = threading.Lock()
         self.running = True
@@ -52,6 +53,9 @@ class FakeRosRobot:
             if rel >= self.stop_at:
                 self.t_stop = now
                 break
+            if self.gap[0] <= rel < self.gap[1]:
+                time.sleep(0.002)
+                continue
             if self.msg is not None:
                 D.lowstate_crc(D.lowstate_raw(self.msg))
             with self.lock:

@@ -424,6 +424,27 @@ def test_bad_crc_is_dropped_counted_and_a_run_of_them_damps(clip_dir, tmp_path):
     assert t_damp - (robot.t0 + 0.6) < 0.5  # 5 bad messages (10 ms) and the next tick, well before stale (1 s)
 
 
+def test_a_gap_in_damp_init_keeps_the_50_hz_grid(clip_dir, tmp_path):
+    """A /lowstate gap in damp_init (stale, but under 1 s: the pre-damping restarts) is met at the regular 50 Hz ticks,
+    not by ticking at once again and again: that spun the loop (at SCHED_FIFO on the robot, starving the DDS thread
+    that brings the next state) and pushed its time grid seconds ahead, so that it then sent nothing for seconds (a
+    2-core CI run: one 7.8 s hole, damp_init never left, 14 LowCmd received in 5 s)."""
+    robot = FakeRosRobot(clip_dir / "a.npz", gap=(0.2, 0.45), stop_at=1.5)
+    args, out = deploy_args(make_checkpoint(tmp_path / "r.pt"), clip_dir / "a.npz", pre_damping_s=0.5), {}
+    loop = threading.Thread(target=lambda: out.setdefault("stats", D.main(args, robot=robot)), daemon=True)
+    loop.start()
+    loop.join(30.0)  # about 1.7 s; a grid run ahead sleeps until it (minutes, hours)
+    robot.close()
+    assert not loop.is_alive(), f"the loop did not end within 30 s; {len(robot.writes)} commands written"
+    stats = out["stats"]
+    t = np.array([w[0] for w in robot.writes]) - robot.t0
+    in_gap = int(((t >= 0.2) & (t < 0.45)).sum())
+    assert in_gap <= 20, (in_gap, stats)  # 12.5 ticks at 50 Hz (the spinning loop: thousands)
+    assert np.diff(t).max() < 0.25 and stats["period_ms_max_dev"] < 250, (np.diff(t).max(), stats)
+    assert [e["state"] for e in stats["events"]][:3] == ["damp_init", "approach", "hold"], stats["events"]
+    assert "stale" in stats["exit_reason"], stats["exit_reason"]
+
+
 def test_a_gap_in_the_first_states_restarts_pre_damping(tmp_path):
     """damp_init already sends damping: a stale /lowstate there (a DDS start-up gap, seen in the two-process test)
     restarts the pre-damping time instead of ending the run; the approach starts only after --pre-damping-s of fresh
