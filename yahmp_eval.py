@@ -30,9 +30,11 @@ import dataclasses
 import glob
 import json
 import math
-import multiprocessing as mp
+import multiprocessing
 import os
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -889,6 +891,7 @@ _WORKER: dict = {}
 
 
 def _worker_init(model_path: str):
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the parent alone handles it
     torch.set_num_threads(1)
     _WORKER["m"] = load_model(model_path)
 
@@ -932,6 +935,31 @@ def wrist_modes(spec: str, n: int) -> list[bool]:
     return [v == "zero" for v in (vals * n if len(vals) == 1 else vals)]
 
 
+def spawn_pool(workers: int, initializer=None, initargs=()):
+    """The worker processes. Spawn, not fork: a forked child of a process whose torch/Warp threads are running (a
+    test session, a notebook) can deadlock. They are born ignoring SIGINT (an ignored signal stays so across exec, and
+    Python then installs no KeyboardInterrupt handler): Ctrl-C reaches the whole process group, and a worker still
+    importing printed a traceback; the parent alone handles it. The cost: a Ctrl-C in the milliseconds the pool takes
+    to start (35 ms for 2 workers, 0.3 s for 16, measured under load) is ignored. A SIGTERM then waits for the pool,
+    which is stopped before the SIGTERM is sent again to this process, to its restored handler."""
+    spawn = lambda: multiprocessing.get_context("spawn").Pool(workers, initializer, initargs)  # noqa: E731
+    if threading.current_thread() is not threading.main_thread():
+        return spawn()  # signal dispositions are the main thread's to set
+    pending = []
+    old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    old_term = signal.signal(signal.SIGTERM, lambda signum, frame: pending.append(signum))
+    try:
+        pool = spawn()
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+    if pending and old_term != signal.SIG_IGN:
+        pool.terminate()
+        pool.join()
+        os.kill(os.getpid(), signal.SIGTERM)  # the stop it waited for: the script's handler, or the default action
+    return pool
+
+
 def run_mujoco(policies, units, args, keep: set) -> list[list[dict]]:
     nproc = args.num_procs or os.cpu_count() or 1
     wz = wrist_modes(args.wrist_ref, len(policies))
@@ -941,8 +969,7 @@ def run_mujoco(policies, units, args, keep: set) -> list[list[dict]]:
         flat = [_eval_unit(t) for t in tasks]
     else:
         order = sorted(range(len(tasks)), key=lambda i: -(tasks[i][1][3] - tasks[i][1][2]))  # longest clips first
-        # spawn, not fork: a forked child of a process whose torch/Warp threads are running can deadlock
-        with mp.get_context("spawn").Pool(nproc, _worker_init, (args.model,)) as pool:
+        with spawn_pool(nproc, _worker_init, (args.model,)) as pool:  # terminated at the end
             done = pool.map(_eval_unit, [tasks[i] for i in order], chunksize=1)
         flat = [None] * len(tasks)
         for i, r in zip(order, done):
@@ -2256,9 +2283,23 @@ def main(args: Args) -> dict:
     return summary
 
 
+_STOPPED_BY = [signal.SIGINT]
+
+
+def _raise_stop(signum, frame):
+    _STOPPED_BY[0] = signum
+    raise KeyboardInterrupt  # SIGTERM (a cluster's stop) ends the script as Ctrl-C does
+
+
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, _raise_stop)
     try:
         main(tyro.cli(Args, args=_merge_repeated_flags(sys.argv[1:])))
     except EvalError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:  # the staging folder is removed at exit; a previous --out stays as it was
+        name = signal.Signals(_STOPPED_BY[0]).name
+        print(f"[eval] stopped by {name} before the end: nothing written, an existing output folder is unchanged",
+              file=sys.stderr)
+        sys.exit(128 + _STOPPED_BY[0])

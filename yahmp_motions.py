@@ -19,8 +19,10 @@ import multiprocessing
 import os
 import pickle
 import re
+import signal
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from collections import defaultdict
@@ -691,6 +693,31 @@ def _convert_one(job) -> tuple:
         return str(src), str(dst), 0, 0, None, f"cannot write {dst} ({e.strerror or e})"
 
 
+def spawn_pool(workers: int, initializer=None, initargs=()):
+    """The worker processes. Spawn, not fork: a forked child of a process whose torch/Warp threads are running (a
+    test session, a notebook) can deadlock. They are born ignoring SIGINT (an ignored signal stays so across exec, and
+    Python then installs no KeyboardInterrupt handler): Ctrl-C reaches the whole process group, and a worker still
+    importing printed a traceback; the parent alone handles it. The cost: a Ctrl-C in the milliseconds the pool takes
+    to start (35 ms for 2 workers, 0.3 s for 16, measured under load) is ignored. A SIGTERM then waits for the pool,
+    which is stopped before the SIGTERM is sent again to this process, to its restored handler."""
+    spawn = lambda: multiprocessing.get_context("spawn").Pool(workers, initializer, initargs)  # noqa: E731
+    if threading.current_thread() is not threading.main_thread():
+        return spawn()  # signal dispositions are the main thread's to set
+    pending = []
+    old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    old_term = signal.signal(signal.SIGTERM, lambda signum, frame: pending.append(signum))
+    try:
+        pool = spawn()
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+    if pending and old_term != signal.SIG_IGN:
+        pool.terminate()
+        pool.join()
+        os.kill(os.getpid(), signal.SIGTERM)  # the stop it waited for: the script's handler, or the default action
+    return pool
+
+
 def convert(srcs, out: Path, fps=None, isaac=False, trim=False, trim_window=5, workers=1, force=False,
             skip_bad=False, compress=False, progress=True) -> dict:  # fmt: skip
     """Convert source files/folders/globs into YAHMP clips under `out`. Returns counts and the bad clips."""
@@ -708,9 +735,7 @@ def convert(srcs, out: Path, fps=None, isaac=False, trim=False, trim_window=5, w
     report = {"converted": 0, "skipped": len(jobs) - len(todo), "bad": [], "frames_in": 0, "frames_out": 0,
               "seconds": 0.0}  # fmt: skip
     t0 = time.perf_counter()
-    # spawn, not fork: forking a process whose torch/Warp threads are running (a test session, a notebook) can
-    # deadlock the children
-    pool = multiprocessing.get_context("spawn").Pool(workers) if workers > 1 else None
+    pool = spawn_pool(workers) if workers > 1 else None
     try:
         results = (pool.imap_unordered if pool else map)(_convert_one, [(s, d, opt) for s, d in todo])
         bar = tqdm(results, total=len(todo), desc="convert", unit="clip", disable=not progress or len(todo) < 2)
@@ -1757,7 +1782,21 @@ def main(argv=None) -> int:
     except ClipError as e:
         print(f"error: {e.path}: {e.problem}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # every clip is written atomically: those written are whole, nothing half is left
+        name = signal.Signals(_STOPPED_BY[0]).name
+        print(f"stopped by {name}: the clips written so far are whole; the same command converts the rest",
+              file=sys.stderr)
+        return 128 + _STOPPED_BY[0]
+
+
+_STOPPED_BY = [signal.SIGINT]
+
+
+def _raise_stop(signum, frame):
+    _STOPPED_BY[0] = signum
+    raise KeyboardInterrupt  # SIGTERM (a cluster's stop) ends the script as Ctrl-C does
 
 
 if __name__ == "__main__":
+    signal.signal(signal.SIGTERM, _raise_stop)
     sys.exit(main())

@@ -59,3 +59,16 @@ def formats_sections() -> dict:
 def backticked(cell: str) -> list:
     """The `names` of a table cell (a cell may list several keys)."""
     return cell.split("`")[1::2]
+
+
+def spawned_children(pid: int) -> list:
+    """The multiprocessing spawn workers among the children of process `pid` (from /proc)."""
+    kids = []
+    for d in Path("/proc").iterdir():
+        try:
+            if d.name.isdigit() and int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid and \
+                    b"spawn_main" in (d / "cmdline").read_bytes():
+                kids.append(int(d.name))
+        except (OSError, ValueError, IndexError):
+            pass
+    return kids

@@ -1,6 +1,6 @@
 """The four scripts copy shared code on purpose (CleanRL style); this proves the copies agree: the network code that
 reads a checkpoint is the same source everywhere, and the robot constants (joint order, default pose, tracked and
-evaluation bodies, motor table) are the same values."""
+evaluation bodies, motor table) are the same values; the two trainers' resume rule is the same source."""
 import inspect
 
 import numpy as np
@@ -8,6 +8,7 @@ import pytest
 
 import yahmp_deploy
 import yahmp_eval
+import yahmp_motions
 import yahmp_ppo
 import yahmp_teacher_student
 
@@ -27,3 +28,15 @@ def test_robot_constants_agree(mod):
     for const in ["TRACKED_BODIES", "EVAL_BODIES", "MOTORS"]:
         if hasattr(mod, const):
             assert getattr(mod, const) == getattr(yahmp_ppo, const), const
+
+
+@pytest.mark.parametrize("name", ["typed_fields", "resume_flags", "check_mode_flags", "check_writable", "StopSignals"])
+def test_the_trainers_resume_rule_is_the_same_source(name):
+    assert inspect.getsource(getattr(yahmp_teacher_student, name)) == inspect.getsource(getattr(yahmp_ppo, name))
+
+
+@pytest.mark.parametrize("name", ["spawn_pool", "_raise_stop"])
+def test_the_worker_pools_and_stops_are_the_same_source(name):
+    """yahmp_eval.py (--sim mujoco) and yahmp_motions.py convert start their spawn workers alike (born ignoring
+    SIGINT, a SIGTERM during the start waits for the pool) and end alike on SIGTERM."""
+    assert inspect.getsource(getattr(yahmp_eval, name)) == inspect.getsource(getattr(yahmp_motions, name))

@@ -393,3 +393,48 @@ def test_curves_from_tensorboard_events(tmp_path):
     assert (tmp_path / "out" / "clips.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(E.EvalError, match="not a training run directory"):
         E.write_curves(str(tmp_path), tmp_path / "out2")
+
+
+@pytest.mark.parametrize("when", ["starting", "simulating"])
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_stopped_evaluation_writes_nothing_and_ends_in_one_line(model, tmp_path, sig, when):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) or SIGTERM (to the script alone, as a
+    cluster's stop) while 2 worker processes start (import) or simulate the built-in clips: exit 128 + the signal with
+    one line and no traceback; the existing --out folder (--overwrite given) is unchanged and no staging folder is left
+    beside it. (Before the workers were born ignoring SIGINT, one still importing printed a KeyboardInterrupt
+    traceback: 3 of 3 runs under load.)"""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+    from conftest import spawned_children
+    root = Path(__file__).resolve().parent.parent
+    ck = save_ckpt(tmp_path / "zero.pt", nominal_meta(), zero_output=True)
+    out = tmp_path / "out"; out.mkdir(); (out / "mine.txt").write_text("a previous result")
+    p = subprocess.Popen([sys.executable, "-u", str(root / "yahmp_eval.py"), "--ckpt", str(ck), "--motions",
+                          str(root / "assets/motions"), "--sim", "mujoco", "--num-procs", "2", "--out", str(out),
+                          "--overwrite", "--no-plots"], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True,  # SIGINT as a terminal leaves it: a shell's `cmd &`
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # (which CI may be) ignores it
+    line = ""
+    while "policies x" not in line:
+        line = p.stdout.readline()
+        assert line or p.poll() is None, p.stderr.read()
+    t_end = time.time() + 60
+    while len(spawned_children(p.pid)) < 2 and time.time() < t_end:  # the pool's workers exist: they import torch
+        time.sleep(0.01)
+    assert len(spawned_children(p.pid)) >= 2, p.stderr.read() if p.poll() is not None else "no workers in 60 s"
+    time.sleep(3.0 if when == "simulating" else 0.3)  # and then simulate (idle); the pool has started (35 ms)
+    assert p.poll() is None, "the evaluation ended before the signal: give it longer clips"
+    if sig == "SIGINT":
+        os.killpg(p.pid, signal.SIGINT)
+    else:
+        p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    num = getattr(signal, sig)
+    assert p.returncode == 128 + num, err
+    assert "Traceback" not in err and f"stopped by {sig} before the end" in err, err
+    assert sorted(x.name for x in out.iterdir()) == ["mine.txt"] and (out / "mine.txt").read_text() == "a previous result"
+    assert [x.name for x in tmp_path.iterdir() if x.name.startswith(".out.")] == []

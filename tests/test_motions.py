@@ -433,3 +433,42 @@ def test_render_small_video(shared_dir, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     for s in (".gif", ".mp4"):
         assert (tmp_path / f"clip{s}").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_stopped_convert_leaves_whole_clips_and_ends_in_one_line(tmp_path, sig):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) or SIGTERM (to the script alone) while 2
+    spawned workers start and convert: exit 128 + the signal with one line and no traceback (a worker still starting
+    printed one, before the workers were born ignoring SIGINT); every clip written loads, no temporary file is left,
+    and the same command then converts the rest."""
+    import signal
+    import time
+    from conftest import spawned_children
+    src = tmp_path / "src"
+    src.mkdir()
+    q = np.tile([1.0, 0, 0, 0], (3000, 1))
+    for i in range(60):  # 60 s clips at 50 fps: a few seconds of work for 2 workers
+        np.savez(src / f"c{i:02d}.npz", fps=50.0, root_pos=np.tile([0, 0, 0.78], (3000, 1)), root_quat=q,
+                 dof_pos=np.full((3000, 29), 0.01 * (i % 10)))
+    cmd = [sys.executable, str(Path(ym.__file__)), "convert", str(src), "--out", str(tmp_path / "out"), "--workers", "2"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as from a terminal
+    t_end = time.time() + 60
+    while time.time() < t_end and p.poll() is None and len(spawned_children(p.pid)) < 2:
+        time.sleep(0.01)
+    time.sleep(0.3)  # the pool has started; its workers import numpy and mujoco
+    assert p.poll() is None, "convert ended before the signal: give it more clips"
+    if sig == "SIGINT":
+        os.killpg(p.pid, signal.SIGINT)
+    else:
+        p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 128 + getattr(signal, sig), err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith(f"stopped by {sig}: "), err
+    done = sorted((tmp_path / "out").glob("*.npz")) if (tmp_path / "out").exists() else []
+    assert len(done) < 60 and not list(tmp_path.rglob("*.tmp")), len(done)
+    for f in done:
+        ym.load_clip(f)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and f"{len(done)} already converted, converting {60 - len(done)}" in r.stdout, r.stdout
+
