@@ -831,7 +831,9 @@ def test_learning_smoke_standing_clip(tmp_path):
            "128", "--iterations", str(SMOKE_ITERATIONS), "--init-std", "0.5", "--desired-kl", "0.02",
            "--update-epochs", "2", "--num-minibatches", "2", "--seed", "2", "--device", "cpu", "--save-every",
            "10000", "--log-every", "50", "--run-dir", str(run)]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    # 3 h: on 2026-12-22 the 2-core AMD EPYC machine ran this at 465 env steps/s (half its usual 850-1,000), and
+    # the 600 iterations passed the former 3,600 s limit at iteration ~545; the learning, not the speed, is tested
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=3 * 3600)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     ck = Y.read_checkpoint(str(run / "checkpoint.pt"))
     assert ck["iteration"] == SMOKE_ITERATIONS
