@@ -185,6 +185,29 @@ class Normalizer(nn.Module):
     def forward(self, x):
         return (x - self.mean) / (self.var.sqrt() + 1e-2)
 
+def conv1d_time_major(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
+    """conv over time for x (N, L, C) stored time-major (each step's C channels contiguous), as a strided window view
+    and one matrix product: the windows (N, L', C, k) -> (N, L', C * k) @ conv.weight (out, C * k)^T + bias. Equal to
+    conv(x.transpose(1, 2)).transpose(1, 2) within float rounding (tests/test_ppo.py), with the same parameters, but
+    without cuDNN's layout transforms of a transposed input (on an H100 the top cost of the PPO update:
+    docs/performance.md)."""
+    windows = x.unfold(1, conv.kernel_size[0], conv.stride[0])  # (N, L', C, k), a view
+    return nn.functional.linear(windows.flatten(2), conv.weight.flatten(1), conv.bias)
+
+def temporal_conv_net(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """HistoryEncoder's and FutureEncoder's net (Conv1d, ELU, Conv1d, ELU, Flatten, Linear, ELU) on time-major blocks
+    x (N, L, C), each Conv1d as conv1d_time_major. nn.Flatten of the channel-major (N, channels, L2) gives the Linear
+    its inputs in the order c * L2 + t; ours are t * channels + c, so the Linear's columns are read in that order.
+    An ONNX export runs the net as built (nn.Conv1d on the channel-major input, the same result within float rounding):
+    the exported graph keeps the Conv nodes of the released policy, which yahmp_eval.py's onnx_actor reads."""
+    if torch.onnx.is_in_onnx_export():
+        return net(x.transpose(1, 2))
+    conv1, _, conv2, _, _, linear, _ = net
+    x = nn.functional.elu(conv1d_time_major(x, conv1))
+    x = nn.functional.elu(conv1d_time_major(x, conv2))  # (N, L2, channels)
+    weight = linear.weight.view(linear.out_features, conv2.out_channels, -1).transpose(1, 2).flatten(1)
+    return nn.functional.elu(nn.functional.linear(x.flatten(1), weight, linear.bias))
+
 class HistoryEncoder(nn.Module):
     """1D temporal conv net over the H past blocks. The paper's text gives (48, 24) channels, kernels (6, 4),
     strides (2, 2), which cannot process 10 steps; we follow the authors' code: Conv1d(block->64, k4, s2), ELU,
@@ -198,7 +221,7 @@ class HistoryEncoder(nn.Module):
         self.net = nn.Sequential(nn.Conv1d(block_dim, 64, 4, 2), nn.ELU(), nn.Conv1d(64, 32, kernel2, 1), nn.ELU(),
                                  nn.Flatten(), nn.Linear(32 * (length1 - kernel2 + 1), 128), nn.ELU())
     def forward(self, hist):  # (N, H*block) -> (N, 128)
-        return self.net(hist.view(-1, self.history, self.block_dim).transpose(1, 2))
+        return temporal_conv_net(self.net, hist.unflatten(1, (self.history, self.block_dim)))
 
 class FutureEncoder(nn.Module):
     """Small 1D temporal conv net over the K future command blocks (--future's and the teacher's motion encoder):
@@ -214,7 +237,7 @@ class FutureEncoder(nn.Module):
                                  nn.Flatten(), nn.Linear(16 * (length1 - k2 + 1), 64), nn.ELU())
 
     def forward(self, fut):  # (N, K*command) -> (N, 64)
-        return self.net(fut.view(-1, self.future, self.command_dim).transpose(1, 2))
+        return temporal_conv_net(self.net, fut.unflatten(1, (self.future, self.command_dim)))
 
 def mlp(inp: int, out: int) -> nn.Sequential:
     """(512, 512, 256, 128) ELU MLP, LayerNorm on the last hidden layer."""
@@ -232,7 +255,9 @@ class Actor(nn.Module):
         self.mlp = mlp(block_dim + (128 if history > 0 else 0) + (64 if future > 0 else 0), num_actions)
         self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_std)))
     def forward(self, obs):  # (N, obs_dim) -> action mean (N, 29)
-        x = self.normalizer(obs)
+        return self.from_normalized(self.normalizer(obs))
+
+    def from_normalized(self, x):  # the PPO update's inputs are normalized once per update (behaviour_statistics)
         if self.future_encoder is not None:  # [b_t, history, future]: the future block is last
             x, fut = x[:, : -self.future_dim], self.future_encoder(x[:, -self.future_dim :])
         cur, hist = x[:, : self.block_dim], x[:, self.block_dim :]

@@ -19,8 +19,9 @@ whole run; with --sim warp "warp_timing": per batch and overall worlds, control 
 seconds, ms per control step, world-steps and clip-seconds per wall second, live fraction, how the CUDA graphs ran,
 and with --verbose the ms per control step of each phase: WARP_TIMING_FIELDS, also written there under "fields"),
 per_clip.csv, box_plots.png/.pdf, trace_<clip>_<joint>.png/.pdf, video_<policy>_<clip>.mp4 (or .gif).
-Videos render offscreen: EGL on a GPU machine, OSMesa on CPU (Debian/Ubuntu package `libosmesa6`); MP4 needs the
-optional Python packages imageio + imageio-ffmpeg, otherwise a GIF is written.
+Videos render offscreen: MUJOCO_GL, or where it is unset and there is no display, EGL where it makes a context (a
+GPU's driver, or Mesa on the CPU: Debian/Ubuntu packages `libegl1`, `libegl-mesa0`), else OSMesa (`libosmesa6`); MP4
+needs the optional Python packages imageio + imageio-ffmpeg, otherwise a GIF is written.
 """
 from __future__ import annotations
 
@@ -40,7 +41,100 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
-os.environ.setdefault("MUJOCO_GL", "egl" if os.path.exists("/dev/nvidia0") else "osmesa")  # offscreen video
+# Offscreen rendering (videos) takes its GL backend from MUJOCO_GL, which mujoco reads when it is first imported:
+# choose_gl() sets it just before, in the same words in every script that renders (tests/test_copies_agree.py).
+def _gl_context(backend: str) -> str:
+    """'' where `backend` ("egl" or "osmesa") can make an OpenGL context here as mujoco.egl / mujoco.osmesa do, else
+    what failed. EGL: a display on an EGL device (EGL_EXT_platform_device, as mujoco.egl: NVIDIA's driver on a GPU,
+    Mesa's llvmpipe on a CPU) initializes and has an OpenGL pbuffer config; OSMesa: libOSMesa makes a context.
+    ctypes only: gl_probe runs it in a bare child Python."""
+    import ctypes
+    c, i, ref, ptr = ctypes.c_void_p, ctypes.c_int, ctypes.byref, ctypes.POINTER
+    lib, names = None, {"egl": ["libEGL.so.1", "libEGL.so"], "osmesa": ["libOSMesa.so.8", "libOSMesa.so"]}[backend]
+    for name in names:
+        try:
+            lib = ctypes.CDLL(name)
+            break
+        except OSError:
+            pass
+    if lib is None:
+        return f"no {names[0]}"
+    if backend == "osmesa":
+        lib.OSMesaCreateContextExt.restype, lib.OSMesaCreateContextExt.argtypes = c, [i, i, i, i, c]
+        lib.OSMesaDestroyContext.argtypes = [c]
+        context = lib.OSMesaCreateContextExt(0x1908, 24, 8, 0, None)  # OSMESA_RGBA, mujoco.osmesa's depth, stencil
+        if context:
+            lib.OSMesaDestroyContext(context)
+        return "" if context else "OSMesaCreateContextExt failed"
+    lib.eglGetProcAddress.restype, lib.eglGetProcAddress.argtypes = c, [ctypes.c_char_p]
+    query, display_of = lib.eglGetProcAddress(b"eglQueryDevicesEXT"), lib.eglGetProcAddress(b"eglGetPlatformDisplayEXT")
+    if not (query and display_of):
+        return f"{name} without EGL_EXT_device_enumeration"
+    query, display_of = ctypes.CFUNCTYPE(i, i, ptr(c), ptr(i))(query), ctypes.CFUNCTYPE(c, i, c, c)(display_of)
+    lib.eglInitialize.argtypes, lib.eglTerminate.argtypes = [c, c, c], [c]
+    lib.eglChooseConfig.argtypes = [c, ptr(i), ptr(c), i, ptr(i)]
+    devices, n = (c * 16)(), i(0)
+    if not query(16, devices, ref(n)) or n.value == 0:
+        return "no EGL device"
+    want = (i * 7)(0x3033, 0x1, 0x3040, 0x8, 0x3025, 24, 0x3038)  # SURFACE_TYPE PBUFFER, RENDERABLE OPENGL, DEPTH 24
+    for device in devices[:n.value]:
+        display = display_of(0x313F, device, None)  # EGL_PLATFORM_DEVICE_EXT
+        if display and lib.eglInitialize(display, None, None):
+            config, found = c(), i(0)
+            ok = lib.eglChooseConfig(display, want, ref(config), 1, ref(found)) and found.value > 0
+            lib.eglTerminate(display)
+            if ok:
+                return ""
+    return f"{n.value} EGL device(s), none initializes with an OpenGL config"
+
+
+def gl_probe(backend: str) -> str:
+    """_gl_context(backend) in a bare child Python (python -I -S, ~0.1 s): this process loads no GL driver, and a
+    driver that hangs costs 20 s, not the run."""
+    import inspect
+    import subprocess
+    try:
+        code = f"{inspect.getsource(_gl_context)}\nprint('why:', _gl_context({backend!r}))"  # a driver may print too
+    except OSError:  # no source file (the script run from a string): here, then
+        return _gl_context(backend)
+    try:
+        r = subprocess.run([sys.executable, "-I", "-S", "-c", code], capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"its probe failed ({type(e).__name__})"
+    why = [line[5:] for line in r.stdout.splitlines() if line.startswith("why: ")]
+    return why[-1] if r.returncode == 0 and why else f"its probe ended with status {r.returncode}"
+
+
+def offscreen_backend() -> str:
+    """The offscreen backend: EGL where it can make a context (a GPU, or Mesa on a CPU), else OSMesa (also where
+    neither can: rendering then fails, and gl_help says why). A PYOPENGL_PLATFORM that names one is tried first
+    (mujoco.egl and mujoco.osmesa refuse any other)."""
+    order = sorted(("egl", "osmesa"), key=lambda b: b != os.environ.get("PYOPENGL_PLATFORM"))
+    return next((b for b in order if not gl_probe(b)), "osmesa")
+
+
+def choose_gl() -> None:
+    """MUJOCO_GL, once, before mujoco is imported: the user's when set; with a display (DISPLAY, WAYLAND_DISPLAY) or
+    off Linux, mujoco's own (GLFW, CGL); else offscreen_backend(). In os.environ, so child processes keep the choice."""
+    display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    if sys.platform.startswith("linux") and not (os.environ.get("MUJOCO_GL") or display):
+        os.environ["MUJOCO_GL"] = offscreen_backend()
+
+
+def gl_help() -> str:
+    """For a rendering failure: what each offscreen backend says here, and what would help."""
+    why = {b: gl_probe(b) for b in ("egl", "osmesa")}
+    gl, works = os.environ.get("MUJOCO_GL", ""), [b for b in why if not why[b]]
+    now = f"MUJOCO_GL={gl}" if gl else "MUJOCO_GL unset"
+    if not works:
+        return (f"{now}; no offscreen OpenGL here (EGL: {why['egl']}; OSMesa: {why['osmesa']}): install "
+                "libegl1 and libegl-mesa0 (EGL: a GPU's driver, or Mesa on the CPU) or libosmesa6 (OSMesa)")
+    if gl.lower() not in works:
+        return f"{now}, but {works[0]} makes a context here: try MUJOCO_GL={works[0]}"
+    return f"{now}, which makes a context here"
+
+
+choose_gl()
 import mujoco  # noqa: E402
 import numpy as np
 import torch
@@ -408,6 +502,29 @@ class Normalizer(nn.Module):
     def forward(self, x):
         return (x - self.mean) / (self.var.sqrt() + 1e-2)
 
+def conv1d_time_major(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
+    """conv over time for x (N, L, C) stored time-major (each step's C channels contiguous), as a strided window view
+    and one matrix product: the windows (N, L', C, k) -> (N, L', C * k) @ conv.weight (out, C * k)^T + bias. Equal to
+    conv(x.transpose(1, 2)).transpose(1, 2) within float rounding (tests/test_ppo.py), with the same parameters, but
+    without cuDNN's layout transforms of a transposed input (on an H100 the top cost of the PPO update:
+    docs/performance.md)."""
+    windows = x.unfold(1, conv.kernel_size[0], conv.stride[0])  # (N, L', C, k), a view
+    return nn.functional.linear(windows.flatten(2), conv.weight.flatten(1), conv.bias)
+
+def temporal_conv_net(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """HistoryEncoder's and FutureEncoder's net (Conv1d, ELU, Conv1d, ELU, Flatten, Linear, ELU) on time-major blocks
+    x (N, L, C), each Conv1d as conv1d_time_major. nn.Flatten of the channel-major (N, channels, L2) gives the Linear
+    its inputs in the order c * L2 + t; ours are t * channels + c, so the Linear's columns are read in that order.
+    An ONNX export runs the net as built (nn.Conv1d on the channel-major input, the same result within float rounding):
+    the exported graph keeps the Conv nodes of the released policy, which yahmp_eval.py's onnx_actor reads."""
+    if torch.onnx.is_in_onnx_export():
+        return net(x.transpose(1, 2))
+    conv1, _, conv2, _, _, linear, _ = net
+    x = nn.functional.elu(conv1d_time_major(x, conv1))
+    x = nn.functional.elu(conv1d_time_major(x, conv2))  # (N, L2, channels)
+    weight = linear.weight.view(linear.out_features, conv2.out_channels, -1).transpose(1, 2).flatten(1)
+    return nn.functional.elu(nn.functional.linear(x.flatten(1), weight, linear.bias))
+
 class HistoryEncoder(nn.Module):
     """1D temporal conv net over the H past blocks. The paper's text gives (48, 24) channels, kernels (6, 4),
     strides (2, 2), which cannot process 10 steps; we follow the authors' code: Conv1d(block->64, k4, s2), ELU,
@@ -421,7 +538,7 @@ class HistoryEncoder(nn.Module):
         self.net = nn.Sequential(nn.Conv1d(block_dim, 64, 4, 2), nn.ELU(), nn.Conv1d(64, 32, kernel2, 1), nn.ELU(),
                                  nn.Flatten(), nn.Linear(32 * (length1 - kernel2 + 1), 128), nn.ELU())
     def forward(self, hist):  # (N, H*block) -> (N, 128)
-        return self.net(hist.view(-1, self.history, self.block_dim).transpose(1, 2))
+        return temporal_conv_net(self.net, hist.unflatten(1, (self.history, self.block_dim)))
 
 class FutureEncoder(nn.Module):
     """Small 1D temporal conv net over the K future command blocks (--future's and the teacher's motion encoder):
@@ -437,7 +554,7 @@ class FutureEncoder(nn.Module):
                                  nn.Flatten(), nn.Linear(16 * (length1 - k2 + 1), 64), nn.ELU())
 
     def forward(self, fut):  # (N, K*command) -> (N, 64)
-        return self.net(fut.view(-1, self.future, self.command_dim).transpose(1, 2))
+        return temporal_conv_net(self.net, fut.unflatten(1, (self.future, self.command_dim)))
 
 def mlp(inp: int, out: int) -> nn.Sequential:
     """(512, 512, 256, 128) ELU MLP, LayerNorm on the last hidden layer."""
@@ -455,7 +572,9 @@ class Actor(nn.Module):
         self.mlp = mlp(block_dim + (128 if history > 0 else 0) + (64 if future > 0 else 0), num_actions)
         self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_std)))
     def forward(self, obs):  # (N, obs_dim) -> action mean (N, 29)
-        x = self.normalizer(obs)
+        return self.from_normalized(self.normalizer(obs))
+
+    def from_normalized(self, x):  # the PPO update's inputs are normalized once per update (behaviour_statistics)
         if self.future_encoder is not None:  # [b_t, history, future]: the future block is last
             x, fut = x[:, : -self.future_dim], self.future_encoder(x[:, -self.future_dim :])
         cur, hist = x[:, : self.block_dim], x[:, self.block_dim :]
@@ -1927,19 +2046,21 @@ def warp_timing(batches: list[dict]) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# --video: offscreen MuJoCo rendering (EGL on a GPU machine, OSMesa on CPU: apt package libosmesa6), the reference
+# --video: offscreen MuJoCo rendering (choose_gl: EGL, on a GPU or Mesa on the CPU, else OSMesa), the reference
 # overlaid as a translucent green ghost robot; MP4 through imageio-ffmpeg where installed, else GIF (Pillow)
 # ----------------------------------------------------------------------------------------------------------
 def _offscreen_gl() -> None:
-    """mujoco picks its GL backend when first imported; if that happened without MUJOCO_GL (GLFW) on a machine
-    with no display, switch to EGL (GPU) or OSMesa (CPU) before the first context is made."""
+    """mujoco picks its GL backend when first imported; if that happened before choose_gl() (another module imported
+    mujoco first: GLFW) on a machine with no display, switch to the offscreen backend before the first context."""
     try:
         from mujoco.rendering.classic import gl_context as glc
     except ImportError:
         return
-    if "DISPLAY" not in os.environ and getattr(glc, "GLContext", None) is not None and glc.GLContext.__module__.startswith("mujoco.glfw"):
+    glfw_ok = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or not sys.platform.startswith("linux")
+    if not glfw_ok and getattr(glc, "GLContext", None) is not None and glc.GLContext.__module__.startswith("mujoco.glfw"):
         import importlib
-        backend = "egl" if os.path.exists("/dev/nvidia0") else "osmesa"
+        gl = os.environ.get("MUJOCO_GL", "").lower()
+        backend = gl if gl in ("egl", "osmesa") else offscreen_backend()
         os.environ.setdefault("PYOPENGL_PLATFORM", backend)
         glc.GLContext = importlib.import_module(f"mujoco.{backend}").GLContext
 
@@ -2270,7 +2391,12 @@ def main(args: Args) -> dict:
         if r is None:
             print(f"[eval] video: clip {clip} not found or invalid", file=sys.stderr)
             continue
-        print(f"[eval] video: {final / write_video(m, out, r, names[0], args.video_fps, args.video_size).name}")
+        try:
+            print(f"[eval] video: {final / write_video(m, out, r, names[0], args.video_fps, args.video_size).name}")
+        except Exception as e:  # noqa: BLE001 - no OpenGL, no ffmpeg: the tables and figures are written all the same
+            print(f"[eval] video: rendering failed ({type(e).__name__}: {str(e).strip()[:200]}); no videos "
+                  f"({gl_help()})", file=sys.stderr)
+            break
     summary["script_seconds"] = time.time() - t_start  # everything up to here: checks, simulation, tables, figures, videos
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     out = publish_staging(out, final)

@@ -32,20 +32,100 @@ from typing import Optional
 
 import numpy as np
 
-# Offscreen rendering needs its GL backend chosen before mujoco is imported, and importing mujoco fails outright
-# when MUJOCO_GL names a library that is absent. On a headless machine with MUJOCO_GL unset: EGL where libEGL
-# exists (NVIDIA's on a GPU machine, Mesa's software renderer on CPU), else OSMesa where libOSMesa exists.
-# With a display, the viewer's default (GLFW) is kept.
-if "MUJOCO_GL" not in os.environ and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-    import ctypes.util
-
-    _backends = [("egl", "EGL"), ("osmesa", "OSMesa")]
-    _backends.sort(key=lambda b: b[0] != os.environ.get("PYOPENGL_PLATFORM"))  # must agree with PyOpenGL's
-    for _gl, _lib in _backends:
-        if ctypes.util.find_library(_lib):
-            os.environ["MUJOCO_GL"] = _gl
+# Offscreen rendering (videos) takes its GL backend from MUJOCO_GL, which mujoco reads when it is first imported:
+# choose_gl() sets it just before, in the same words in every script that renders (tests/test_copies_agree.py).
+def _gl_context(backend: str) -> str:
+    """'' where `backend` ("egl" or "osmesa") can make an OpenGL context here as mujoco.egl / mujoco.osmesa do, else
+    what failed. EGL: a display on an EGL device (EGL_EXT_platform_device, as mujoco.egl: NVIDIA's driver on a GPU,
+    Mesa's llvmpipe on a CPU) initializes and has an OpenGL pbuffer config; OSMesa: libOSMesa makes a context.
+    ctypes only: gl_probe runs it in a bare child Python."""
+    import ctypes
+    c, i, ref, ptr = ctypes.c_void_p, ctypes.c_int, ctypes.byref, ctypes.POINTER
+    lib, names = None, {"egl": ["libEGL.so.1", "libEGL.so"], "osmesa": ["libOSMesa.so.8", "libOSMesa.so"]}[backend]
+    for name in names:
+        try:
+            lib = ctypes.CDLL(name)
             break
+        except OSError:
+            pass
+    if lib is None:
+        return f"no {names[0]}"
+    if backend == "osmesa":
+        lib.OSMesaCreateContextExt.restype, lib.OSMesaCreateContextExt.argtypes = c, [i, i, i, i, c]
+        lib.OSMesaDestroyContext.argtypes = [c]
+        context = lib.OSMesaCreateContextExt(0x1908, 24, 8, 0, None)  # OSMESA_RGBA, mujoco.osmesa's depth, stencil
+        if context:
+            lib.OSMesaDestroyContext(context)
+        return "" if context else "OSMesaCreateContextExt failed"
+    lib.eglGetProcAddress.restype, lib.eglGetProcAddress.argtypes = c, [ctypes.c_char_p]
+    query, display_of = lib.eglGetProcAddress(b"eglQueryDevicesEXT"), lib.eglGetProcAddress(b"eglGetPlatformDisplayEXT")
+    if not (query and display_of):
+        return f"{name} without EGL_EXT_device_enumeration"
+    query, display_of = ctypes.CFUNCTYPE(i, i, ptr(c), ptr(i))(query), ctypes.CFUNCTYPE(c, i, c, c)(display_of)
+    lib.eglInitialize.argtypes, lib.eglTerminate.argtypes = [c, c, c], [c]
+    lib.eglChooseConfig.argtypes = [c, ptr(i), ptr(c), i, ptr(i)]
+    devices, n = (c * 16)(), i(0)
+    if not query(16, devices, ref(n)) or n.value == 0:
+        return "no EGL device"
+    want = (i * 7)(0x3033, 0x1, 0x3040, 0x8, 0x3025, 24, 0x3038)  # SURFACE_TYPE PBUFFER, RENDERABLE OPENGL, DEPTH 24
+    for device in devices[:n.value]:
+        display = display_of(0x313F, device, None)  # EGL_PLATFORM_DEVICE_EXT
+        if display and lib.eglInitialize(display, None, None):
+            config, found = c(), i(0)
+            ok = lib.eglChooseConfig(display, want, ref(config), 1, ref(found)) and found.value > 0
+            lib.eglTerminate(display)
+            if ok:
+                return ""
+    return f"{n.value} EGL device(s), none initializes with an OpenGL config"
 
+
+def gl_probe(backend: str) -> str:
+    """_gl_context(backend) in a bare child Python (python -I -S, ~0.1 s): this process loads no GL driver, and a
+    driver that hangs costs 20 s, not the run."""
+    import inspect
+    import subprocess
+    try:
+        code = f"{inspect.getsource(_gl_context)}\nprint('why:', _gl_context({backend!r}))"  # a driver may print too
+    except OSError:  # no source file (the script run from a string): here, then
+        return _gl_context(backend)
+    try:
+        r = subprocess.run([sys.executable, "-I", "-S", "-c", code], capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"its probe failed ({type(e).__name__})"
+    why = [line[5:] for line in r.stdout.splitlines() if line.startswith("why: ")]
+    return why[-1] if r.returncode == 0 and why else f"its probe ended with status {r.returncode}"
+
+
+def offscreen_backend() -> str:
+    """The offscreen backend: EGL where it can make a context (a GPU, or Mesa on a CPU), else OSMesa (also where
+    neither can: rendering then fails, and gl_help says why). A PYOPENGL_PLATFORM that names one is tried first
+    (mujoco.egl and mujoco.osmesa refuse any other)."""
+    order = sorted(("egl", "osmesa"), key=lambda b: b != os.environ.get("PYOPENGL_PLATFORM"))
+    return next((b for b in order if not gl_probe(b)), "osmesa")
+
+
+def choose_gl() -> None:
+    """MUJOCO_GL, once, before mujoco is imported: the user's when set; with a display (DISPLAY, WAYLAND_DISPLAY) or
+    off Linux, mujoco's own (GLFW, CGL); else offscreen_backend(). In os.environ, so child processes keep the choice."""
+    display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    if sys.platform.startswith("linux") and not (os.environ.get("MUJOCO_GL") or display):
+        os.environ["MUJOCO_GL"] = offscreen_backend()
+
+
+def gl_help() -> str:
+    """For a rendering failure: what each offscreen backend says here, and what would help."""
+    why = {b: gl_probe(b) for b in ("egl", "osmesa")}
+    gl, works = os.environ.get("MUJOCO_GL", ""), [b for b in why if not why[b]]
+    now = f"MUJOCO_GL={gl}" if gl else "MUJOCO_GL unset"
+    if not works:
+        return (f"{now}; no offscreen OpenGL here (EGL: {why['egl']}; OSMesa: {why['osmesa']}): install "
+                "libegl1 and libegl-mesa0 (EGL: a GPU's driver, or Mesa on the CPU) or libosmesa6 (OSMesa)")
+    if gl.lower() not in works:
+        return f"{now}, but {works[0]} makes a context here: try MUJOCO_GL={works[0]}"
+    return f"{now}, which makes a context here"
+
+
+choose_gl()
 import mujoco  # noqa: E402
 import tyro  # noqa: E402
 
@@ -862,19 +942,28 @@ def view(path, fps=None, isaac=False, speed=1.0, loop=True):
             time.sleep(1.0 / FPS / 2)
 
 
+def _offscreen_gl() -> None:
+    """mujoco picks its GL backend when first imported; if that happened before choose_gl() (another module imported
+    mujoco first: GLFW) on a machine with no display, switch to the offscreen backend before the first context."""
+    try:
+        from mujoco.rendering.classic import gl_context as glc
+    except ImportError:
+        return
+    glfw_ok = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or not sys.platform.startswith("linux")
+    if not glfw_ok and getattr(glc, "GLContext", None) is not None and glc.GLContext.__module__.startswith("mujoco.glfw"):
+        import importlib
+        gl = os.environ.get("MUJOCO_GL", "").lower()
+        backend = gl if gl in ("egl", "osmesa") else offscreen_backend()
+        os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+        glc.GLContext = importlib.import_module(f"mujoco.{backend}").GLContext
+
+
 def render(path, out: Path, fps=None, isaac=False, width=640, height=360, video_fps=50.0, distance=3.0,
            azimuth=135.0, elevation=-15.0, seconds=None, shadows=True) -> Path:  # fmt: skip
     """Offscreen rendering (mujoco.Renderer) with a camera following the pelvis; mp4 through imageio-ffmpeg when
-    installed, else an animated GIF (PIL). Returns the written file."""
-    try:  # GLFW needs a display: where mujoco was imported before MUJOCO_GL was set, say so (it would abort)
-        from mujoco.rendering.classic import gl_context
-
-        backend = getattr(gl_context, "GLContext", type).__module__
-    except ImportError:
-        backend = ""
-    if backend.endswith("glfw") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise ClipError(path, "offscreen rendering without a display needs MUJOCO_GL=egl (or osmesa) set before "
-                              "mujoco is imported, e.g. `MUJOCO_GL=egl python yahmp_motions.py render ...`")  # fmt: skip
+    installed, else an animated GIF (PIL). Returns the written file. Where no GL context can be made, a ClipError
+    that says what would help (gl_help)."""
+    _offscreen_gl()  # GLFW needs a display: where mujoco was imported before choose_gl(), the offscreen backend
     clip = load_any(path, fps, isaac)
     model = g1_model()
     data = mujoco.MjData(model)
@@ -898,7 +987,12 @@ def render(path, out: Path, fps=None, isaac=False, width=640, height=360, video_
     camera.type = mujoco.mjtCamera.mjCAMERA_FREE
     camera.distance, camera.azimuth, camera.elevation = distance, azimuth, elevation
     images = []
-    with mujoco.Renderer(model, height, width) as renderer:
+    try:
+        renderer = mujoco.Renderer(model, height, width)
+    except Exception as e:  # noqa: BLE001 - no OpenGL here
+        raise ClipError(path, f"offscreen rendering failed ({type(e).__name__}: {str(e).strip()[:200]}); "
+                              f"{gl_help()}") from None  # fmt: skip
+    with renderer:
         for f in tqdm(frames_idx, desc="render", unit="frame"):
             _set_pose(model, data, clip, f)
             camera.lookat[:] = [data.qpos[0], data.qpos[1], 0.75]
@@ -1659,7 +1753,7 @@ class View:
 @dataclass
 class Render:
     """Render a clip offscreen to a video (mp4 through imageio-ffmpeg, else GIF) with a camera following the
-    pelvis. Headless, MUJOCO_GL is chosen when unset: egl where libEGL exists (GPU, or Mesa on CPU), else osmesa."""
+    pelvis. Headless with MUJOCO_GL unset: egl where it makes a context (GPU, or Mesa on CPU), else osmesa."""
 
     clip: tyro.conf.Positional[Path]
     """a YAHMP clip, or any source file convert reads (converted in memory)"""

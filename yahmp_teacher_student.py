@@ -45,7 +45,100 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
-os.environ.setdefault("MUJOCO_GL", "egl" if os.path.exists("/dev/nvidia0") else "osmesa")  # offscreen video
+# Offscreen rendering (videos) takes its GL backend from MUJOCO_GL, which mujoco reads when it is first imported:
+# choose_gl() sets it just before, in the same words in every script that renders (tests/test_copies_agree.py).
+def _gl_context(backend: str) -> str:
+    """'' where `backend` ("egl" or "osmesa") can make an OpenGL context here as mujoco.egl / mujoco.osmesa do, else
+    what failed. EGL: a display on an EGL device (EGL_EXT_platform_device, as mujoco.egl: NVIDIA's driver on a GPU,
+    Mesa's llvmpipe on a CPU) initializes and has an OpenGL pbuffer config; OSMesa: libOSMesa makes a context.
+    ctypes only: gl_probe runs it in a bare child Python."""
+    import ctypes
+    c, i, ref, ptr = ctypes.c_void_p, ctypes.c_int, ctypes.byref, ctypes.POINTER
+    lib, names = None, {"egl": ["libEGL.so.1", "libEGL.so"], "osmesa": ["libOSMesa.so.8", "libOSMesa.so"]}[backend]
+    for name in names:
+        try:
+            lib = ctypes.CDLL(name)
+            break
+        except OSError:
+            pass
+    if lib is None:
+        return f"no {names[0]}"
+    if backend == "osmesa":
+        lib.OSMesaCreateContextExt.restype, lib.OSMesaCreateContextExt.argtypes = c, [i, i, i, i, c]
+        lib.OSMesaDestroyContext.argtypes = [c]
+        context = lib.OSMesaCreateContextExt(0x1908, 24, 8, 0, None)  # OSMESA_RGBA, mujoco.osmesa's depth, stencil
+        if context:
+            lib.OSMesaDestroyContext(context)
+        return "" if context else "OSMesaCreateContextExt failed"
+    lib.eglGetProcAddress.restype, lib.eglGetProcAddress.argtypes = c, [ctypes.c_char_p]
+    query, display_of = lib.eglGetProcAddress(b"eglQueryDevicesEXT"), lib.eglGetProcAddress(b"eglGetPlatformDisplayEXT")
+    if not (query and display_of):
+        return f"{name} without EGL_EXT_device_enumeration"
+    query, display_of = ctypes.CFUNCTYPE(i, i, ptr(c), ptr(i))(query), ctypes.CFUNCTYPE(c, i, c, c)(display_of)
+    lib.eglInitialize.argtypes, lib.eglTerminate.argtypes = [c, c, c], [c]
+    lib.eglChooseConfig.argtypes = [c, ptr(i), ptr(c), i, ptr(i)]
+    devices, n = (c * 16)(), i(0)
+    if not query(16, devices, ref(n)) or n.value == 0:
+        return "no EGL device"
+    want = (i * 7)(0x3033, 0x1, 0x3040, 0x8, 0x3025, 24, 0x3038)  # SURFACE_TYPE PBUFFER, RENDERABLE OPENGL, DEPTH 24
+    for device in devices[:n.value]:
+        display = display_of(0x313F, device, None)  # EGL_PLATFORM_DEVICE_EXT
+        if display and lib.eglInitialize(display, None, None):
+            config, found = c(), i(0)
+            ok = lib.eglChooseConfig(display, want, ref(config), 1, ref(found)) and found.value > 0
+            lib.eglTerminate(display)
+            if ok:
+                return ""
+    return f"{n.value} EGL device(s), none initializes with an OpenGL config"
+
+
+def gl_probe(backend: str) -> str:
+    """_gl_context(backend) in a bare child Python (python -I -S, ~0.1 s): this process loads no GL driver, and a
+    driver that hangs costs 20 s, not the run."""
+    import inspect
+    import subprocess
+    try:
+        code = f"{inspect.getsource(_gl_context)}\nprint('why:', _gl_context({backend!r}))"  # a driver may print too
+    except OSError:  # no source file (the script run from a string): here, then
+        return _gl_context(backend)
+    try:
+        r = subprocess.run([sys.executable, "-I", "-S", "-c", code], capture_output=True, text=True, timeout=20)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        return f"its probe failed ({type(e).__name__})"
+    why = [line[5:] for line in r.stdout.splitlines() if line.startswith("why: ")]
+    return why[-1] if r.returncode == 0 and why else f"its probe ended with status {r.returncode}"
+
+
+def offscreen_backend() -> str:
+    """The offscreen backend: EGL where it can make a context (a GPU, or Mesa on a CPU), else OSMesa (also where
+    neither can: rendering then fails, and gl_help says why). A PYOPENGL_PLATFORM that names one is tried first
+    (mujoco.egl and mujoco.osmesa refuse any other)."""
+    order = sorted(("egl", "osmesa"), key=lambda b: b != os.environ.get("PYOPENGL_PLATFORM"))
+    return next((b for b in order if not gl_probe(b)), "osmesa")
+
+
+def choose_gl() -> None:
+    """MUJOCO_GL, once, before mujoco is imported: the user's when set; with a display (DISPLAY, WAYLAND_DISPLAY) or
+    off Linux, mujoco's own (GLFW, CGL); else offscreen_backend(). In os.environ, so child processes keep the choice."""
+    display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    if sys.platform.startswith("linux") and not (os.environ.get("MUJOCO_GL") or display):
+        os.environ["MUJOCO_GL"] = offscreen_backend()
+
+
+def gl_help() -> str:
+    """For a rendering failure: what each offscreen backend says here, and what would help."""
+    why = {b: gl_probe(b) for b in ("egl", "osmesa")}
+    gl, works = os.environ.get("MUJOCO_GL", ""), [b for b in why if not why[b]]
+    now = f"MUJOCO_GL={gl}" if gl else "MUJOCO_GL unset"
+    if not works:
+        return (f"{now}; no offscreen OpenGL here (EGL: {why['egl']}; OSMesa: {why['osmesa']}): install "
+                "libegl1 and libegl-mesa0 (EGL: a GPU's driver, or Mesa on the CPU) or libosmesa6 (OSMesa)")
+    if gl.lower() not in works:
+        return f"{now}, but {works[0]} makes a context here: try MUJOCO_GL={works[0]}"
+    return f"{now}, which makes a context here"
+
+
+choose_gl()
 import mujoco  # noqa: E402
 import numpy as np
 import torch
@@ -107,10 +200,10 @@ class Args:
     sim: Optional[Literal["warp", "mujoco"]] = None
     """physics backend: MuJoCo Warp (GPU, or Warp's serial CPU device) or C MuJoCo on all CPU cores (--device cpu);
     default: mujoco with --device cpu (20x faster than Warp's CPU device), warp on CUDA"""
-    cuda_graphs: bool = False
+    cuda_graphs: bool = True
     """CUDA: replay the env step's torch parts, the rollout's policy and the PPO update's mini-batch steps as CUDA
-    graphs; off by default until checked on a GPU (README Performance: tools/gpu_check.sh, whose --benchmark-compare
-    checks them against the eager code first); no effect on the CPU"""
+    graphs (--no-cuda-graphs: eager; check_cuda_graphs, which --benchmark-compare and tools/gpu_check.sh run, compares
+    them with the eager code); no effect on the CPU"""
     seed: int = 1
     """random seed (torch, numpy, python); each torchrun rank adds its rank"""
     run_dir: Optional[str] = None
@@ -150,8 +243,9 @@ class Args:
     track: bool = False
     """CleanRL's --track: also log the tensorboard scalars (the same names, at the same steps: PPO iterations) and
     the --capture-video videos to a Weights & Biases run named after the run directory, config = every flag (needs
-    wandb, in requirements.txt); WANDB_MODE=offline writes it under <run dir>/wandb for a later `wandb sync`; a
-    resumed run continues the same W&B run (its id: <run dir>/wandb.json); a W&B failure is a warning"""
+    wandb, in requirements.txt); its files go to <run dir>/wandb, or $WANDB_DIR/wandb where WANDB_DIR is set
+    (WANDB_MODE=offline: for a later `wandb sync`); a resumed run continues the same W&B run (its id:
+    <run dir>/wandb.json); a W&B failure is a warning"""
     wandb_project_name: str = "yahmp"
     """--track: the W&B project"""
     wandb_entity: Optional[str] = None
@@ -159,8 +253,8 @@ class Args:
     capture_video: bool = False
     """CleanRL's --capture-video: every --video-every iterations and at the last, a video of world 0 over the last
     4 s of rollouts (the reference as a green ghost), to <run dir>/videos/iter_<n>.mp4, tensorboard and W&B;
-    offscreen rendering (MUJOCO_GL: EGL on a GPU machine, OSMesa on a CPU one); a rendering failure is one warning,
-    then no video"""
+    offscreen rendering (MUJOCO_GL; unset and no display: EGL where it makes a context, a GPU or Mesa on the CPU,
+    else OSMesa); a rendering failure is one warning that says what would help, then no video"""
     video_every: int = 1000
     """--capture-video: a video every this many iterations (>= 1), and at the last"""
 
@@ -1000,6 +1094,7 @@ class TrackingEnv:
         self.N = N = args.num_envs
         self.device = dev = resolve_device(args.device)
         self.cuda = dev.type == "cuda"
+        self.graphs = self.cuda and args.cuda_graphs  # the step's torch parts as CUDA graphs (step())
         self.cpu_worlds = None  # MujocoWorlds with --sim mujoco
         self.sim = physics_backend(args)
         if self.sim == "warp":
@@ -1517,7 +1612,7 @@ class TrackingEnv:
         caller's own."""
         if self.timing is not None:
             self._t_last = time.perf_counter()
-        if self.cuda and self.args.cuda_graphs and self.step_graphs is None and self._eager_steps >= 2:
+        if self.graphs and self.step_graphs is None and self._eager_steps >= 2:
             try:
                 self.step_graphs = self._capture_step_graphs()
             except RuntimeError as e:  # e.g. an op a fork added that cannot be captured: the eager step still works
@@ -1633,26 +1728,21 @@ class TrackingEnv:
         """Capture _before_physics, _after_physics and _observe as three CUDA graphs on the stream torch shares with
         Warp (their inputs and outputs keep fixed addresses; random draws advance per replay). Run eagerly twice
         first (allocator, cuBLAS/cuDNN state, the statistics' layout). Returns (before, after, observe)."""
-        stream = torch.cuda.current_stream(self.device)
-        torch.cuda.synchronize(self.device)
-        graphs = [torch.cuda.CUDAGraph() for _ in range(3)]
         self._graph_action = torch.zeros(self.N, 29, device=self.device)
         timing, self.timing = self.timing, None  # no timing ticks (host syncs) inside a capture
         try:
             self._ref_key = None  # each graph decodes the reference it reads (no tensor of an eager step)
-            with torch.cuda.graph(graphs[0], stream=stream):
-                self._before_physics(self._graph_action)
+            before, _ = capture_graph(self._before_physics, self._graph_action)
             self._ref_key = None
-            with torch.cuda.graph(graphs[1], stream=stream):
-                reward, terminated, truncated, terminal_critic, done = self._after_physics(self._graph_action)
+            after, (reward, terminated, truncated, terminal_critic, done) = capture_graph(self._after_physics,
+                                                                                          self._graph_action)
             self._ref_key = None
-            with torch.cuda.graph(graphs[2], stream=stream):
-                obs, critic = self._observe(done)
+            observe, (obs, critic) = capture_graph(self._observe, done)
         finally:
             self.timing = timing
         self._ref_key = None
         self._graph_out = (obs, critic, reward, terminated, truncated, terminal_critic)
-        return tuple(graphs)
+        return before, after, observe
 
     def read_stats(self) -> dict[str, float]:
         """Tensorboard scalars of the statistics since the last call (one host sync; logging only), then cleared:
@@ -1710,6 +1800,29 @@ class Normalizer(nn.Module):
     def forward(self, x):
         return (x - self.mean) / (self.var.sqrt() + 1e-2)
 
+def conv1d_time_major(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
+    """conv over time for x (N, L, C) stored time-major (each step's C channels contiguous), as a strided window view
+    and one matrix product: the windows (N, L', C, k) -> (N, L', C * k) @ conv.weight (out, C * k)^T + bias. Equal to
+    conv(x.transpose(1, 2)).transpose(1, 2) within float rounding (tests/test_ppo.py), with the same parameters, but
+    without cuDNN's layout transforms of a transposed input (on an H100 the top cost of the PPO update:
+    docs/performance.md)."""
+    windows = x.unfold(1, conv.kernel_size[0], conv.stride[0])  # (N, L', C, k), a view
+    return nn.functional.linear(windows.flatten(2), conv.weight.flatten(1), conv.bias)
+
+def temporal_conv_net(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """HistoryEncoder's and FutureEncoder's net (Conv1d, ELU, Conv1d, ELU, Flatten, Linear, ELU) on time-major blocks
+    x (N, L, C), each Conv1d as conv1d_time_major. nn.Flatten of the channel-major (N, channels, L2) gives the Linear
+    its inputs in the order c * L2 + t; ours are t * channels + c, so the Linear's columns are read in that order.
+    An ONNX export runs the net as built (nn.Conv1d on the channel-major input, the same result within float rounding):
+    the exported graph keeps the Conv nodes of the released policy, which yahmp_eval.py's onnx_actor reads."""
+    if torch.onnx.is_in_onnx_export():
+        return net(x.transpose(1, 2))
+    conv1, _, conv2, _, _, linear, _ = net
+    x = nn.functional.elu(conv1d_time_major(x, conv1))
+    x = nn.functional.elu(conv1d_time_major(x, conv2))  # (N, L2, channels)
+    weight = linear.weight.view(linear.out_features, conv2.out_channels, -1).transpose(1, 2).flatten(1)
+    return nn.functional.elu(nn.functional.linear(x.flatten(1), weight, linear.bias))
+
 class HistoryEncoder(nn.Module):
     """1D temporal conv net over the H past blocks. The paper's text gives (48, 24) channels, kernels (6, 4),
     strides (2, 2), which cannot process 10 steps; we follow the authors' code: Conv1d(block->64, k4, s2), ELU,
@@ -1723,7 +1836,7 @@ class HistoryEncoder(nn.Module):
         self.net = nn.Sequential(nn.Conv1d(block_dim, 64, 4, 2), nn.ELU(), nn.Conv1d(64, 32, kernel2, 1), nn.ELU(),
                                  nn.Flatten(), nn.Linear(32 * (length1 - kernel2 + 1), 128), nn.ELU())
     def forward(self, hist):  # (N, H*block) -> (N, 128)
-        return self.net(hist.view(-1, self.history, self.block_dim).transpose(1, 2))
+        return temporal_conv_net(self.net, hist.unflatten(1, (self.history, self.block_dim)))
 
 def mlp(inp: int, out: int) -> nn.Sequential:
     """(512, 512, 256, 128) ELU MLP, LayerNorm on the last hidden layer."""
@@ -1741,7 +1854,9 @@ class Actor(nn.Module):
         self.mlp = mlp(block_dim + (128 if history > 0 else 0) + (64 if future > 0 else 0), num_actions)
         self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_std)))
     def forward(self, obs):  # (N, obs_dim) -> action mean (N, 29)
-        x = self.normalizer(obs)
+        return self.from_normalized(self.normalizer(obs))
+
+    def from_normalized(self, x):  # the PPO update's inputs are normalized once per update (behaviour_statistics)
         if self.future_encoder is not None:  # [b_t, history, future]: the future block is last
             x, fut = x[:, : -self.future_dim], self.future_encoder(x[:, -self.future_dim :])
         cur, hist = x[:, : self.block_dim], x[:, self.block_dim :]
@@ -1765,7 +1880,9 @@ class Critic(nn.Module):
         self.mlp = mlp(block_dim + privileged_dim + (128 if history > 0 else 0) + (64 if future > 0 else 0), 1)
 
     def forward(self, obs):  # (N, critic_dim) -> (N,)
-        x = self.normalizer(obs)
+        return self.from_normalized(self.normalizer(obs))
+
+    def from_normalized(self, x):  # as Actor.from_normalized
         b, h, f = self.block_dim, self.hist_dim, self.future_dim
         parts = [x[:, :b], x[:, b + h + f:]]
         if self.encoder is not None:
@@ -1869,7 +1986,7 @@ class FutureEncoder(nn.Module):
                                  nn.Flatten(), nn.Linear(16 * (length1 - k2 + 1), 64), nn.ELU())
 
     def forward(self, fut):  # (N, K*command) -> (N, 64)
-        return self.net(fut.view(-1, self.future, self.command_dim).transpose(1, 2))
+        return temporal_conv_net(self.net, fut.unflatten(1, (self.future, self.command_dim)))
 
 
 class TeacherActor(nn.Module):
@@ -1889,7 +2006,9 @@ class TeacherActor(nn.Module):
         self.log_std = nn.Parameter(torch.full((num_actions,), math.log(init_std)))
 
     def forward(self, obs):  # (N, teacher_obs_dim) -> action mean (N, 29)
-        x = self.normalizer(obs)
+        return self.from_normalized(self.normalizer(obs))
+
+    def from_normalized(self, x):  # as Actor.from_normalized
         cur, h, _ = self.dims
         parts = [x[:, :cur]]
         if self.encoder is not None:
@@ -1978,9 +2097,22 @@ def load_teacher(source, args: Args, device) -> tuple[TeacherActor, dict]:
     return teacher, meta
 
 
+def capture_graph(fn, *inputs: torch.Tensor):
+    """fn(*inputs) captured as one CUDA graph on the current stream (the one torch shares with Warp). Returns (graph,
+    fn's outputs): the outputs are the graph's own tensors, rewritten by each graph.replay(), which reads the inputs
+    (and every tensor fn reads) at their addresses then. Every capture of the step, the rollout policy and the PPO
+    update goes through here (tests stand a CPU replayer in for it: tests/test_ppo.py). A RuntimeError where the
+    capture fails."""
+    graph = torch.cuda.CUDAGraph()
+    torch.cuda.synchronize()
+    with torch.cuda.graph(graph, stream=torch.cuda.current_stream()):  # Warp's stream, as the warm-up's
+        out = fn(*inputs)
+    return graph, out
+
+
 class GraphedCall:
     """fn(*tensors) -> tensor, on CUDA with --cuda-graphs replayed as a CUDA graph from its third call on (two eager
-    calls first: cuBLAS/cuDNN state): the inputs are copied into static tensors and the output is the graph's own,
+    calls first: cuBLAS state): the inputs are copied into static tensors and the output is the graph's own,
     valid until the next call (the rollout copies it into its storage at once). Eager on the CPU, and, with a
     warning, where the capture fails. The graph reads the networks' parameters and normalizers in place."""
 
@@ -2000,20 +2132,16 @@ class GraphedCall:
 
     def _capture(self, inputs):
         self.inputs = [x.clone() for x in inputs]
-        graph = torch.cuda.CUDAGraph()
-        torch.cuda.synchronize()
         try:
-            with torch.cuda.graph(graph, stream=torch.cuda.current_stream()):  # Warp's stream, as the warm-up's
-                self.output = self.fn(*self.inputs)
-            self.graph = graph
+            self.graph, self.output = capture_graph(self.fn, *self.inputs)
         except RuntimeError as e:
             print(f"warning: {self.fn.__name__} could not be captured as a CUDA graph, running eagerly: {e}", flush=True)
             self.enabled = False
 
 
-def rollout_policy(actor, critic, args: Args, device: torch.device) -> tuple[GraphedCall, GraphedCall]:
-    """The rollout's two network calls, each a CUDA graph on GPU with --cuda-graphs (GraphedCall): the action sample
-    a ~ N(mu(obs), sigma) and the time-out bootstrap r + gamma V(the state at the time-out)."""
+def rollout_policy(actor, critic, args: Args, graphs: bool) -> tuple[GraphedCall, GraphedCall]:
+    """The rollout's two network calls, each a CUDA graph with `graphs` (on CUDA with --cuda-graphs: GraphedCall): the
+    action sample a ~ N(mu(obs), sigma) and the time-out bootstrap r + gamma V(the state at the time-out)."""
     def sample_action(obs):
         mu = actor(obs)
         return mu + actor.log_std.exp() * torch.randn_like(mu)
@@ -2021,7 +2149,6 @@ def rollout_policy(actor, critic, args: Args, device: torch.device) -> tuple[Gra
     def bootstrap(reward, terminal_critic, truncated):
         return reward + args.gamma * critic(terminal_critic) * truncated.float()
 
-    graphs = device.type == "cuda" and args.cuda_graphs
     return GraphedCall(sample_action, graphs), GraphedCall(bootstrap, graphs)
 
 
@@ -2042,7 +2169,7 @@ def console_line(it_done: int, total: int, env_steps: int, sps: float, mean_ret:
 def ppo_loss(actor, critic, mb: dict, args: Args):
     """Clipped PPO loss of a mini-batch: policy surrogate + vf_coef x clipped value loss - ent_coef x entropy.
     Returns (loss, (policy loss, value loss, entropy), mu, sigma, ratio)."""
-    mu = actor(mb["obs"])
+    mu = actor.from_normalized(mb["obs"])  # the batch's inputs are normalized (behaviour_statistics)
     sigma = actor.log_std.exp().expand_as(mu)
     dist = torch.distributions.Normal(mu, sigma, validate_args=False)  # no host sync per mini-batch
     logp = dist.log_prob(mb["actions"]).sum(-1)
@@ -2050,7 +2177,7 @@ def ppo_loss(actor, critic, mb: dict, args: Args):
     adv = mb["advantages"]
     ratio = torch.exp(logp - mb["logprobs"])
     pg = torch.max(-adv * ratio, -adv * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
-    v = critic(mb["critic_obs"])
+    v = critic.from_normalized(mb["critic_obs"])
     v0, ret = mb["values"], mb["returns"]
     v_clip = v0 + torch.clamp(v - v0, -args.clip_coef, args.clip_coef)
     v_loss = torch.max((v - ret) ** 2, (v_clip - ret) ** 2).mean()
@@ -2213,11 +2340,8 @@ class PPOUpdate:
         (eager from then on, with a warning) if the capture fails."""
         self.graph_idx = torch.zeros(mb, dtype=torch.long, device=batch.data.device)
         self.graph_data = batch.data.data_ptr()  # the storage the graph gathers from
-        graph = torch.cuda.CUDAGraph()
-        torch.cuda.synchronize()
         try:
-            with torch.cuda.graph(graph, stream=torch.cuda.current_stream()):  # Warp's stream, as the warm-up's
-                self.minibatch_step(batch.rows(self.graph_idx))
+            graph, _ = capture_graph(lambda idx: self.minibatch_step(batch.rows(idx)), self.graph_idx)
         except RuntimeError as e:
             print(f"warning: the PPO update's CUDA graph could not be captured, updating eagerly: {e}", flush=True)
             self.use_graph = False
@@ -2485,8 +2609,9 @@ class Benchmark:
 
 def behaviour_statistics(actor, critic, rollout: Batch, buf: dict, critic_obs, args: Args, world_size: int) -> Batch:
     """The rollout as one flat batch for the PPO update (a view of its storage). The running normalizers are updated
-    from it first; the behaviour statistics (mu, sigma, log-prob, value) are then evaluated under the new statistics
-    in one batched pass, so that the update's ratios and KL start from 0 (first iteration: raw -> normalized inputs
+    from it first; the inputs are then normalized in place, once for the whole update (the PPO update's networks read
+    them through from_normalized), and the behaviour statistics (mu, sigma, log-prob, value) evaluated on them in
+    num_minibatches slices, so that the update's ratios and KL start from 0 (first iteration: raw -> normalized inputs
     would otherwise look like a huge policy change); GAE advantages (normalized) and returns, written in place."""
     T, N = buf["rewards"].shape
     flat = rollout.flat()  # (T * N, width): obs, critic_obs, actions, logprobs, mu, sigma, values, ...
@@ -2497,13 +2622,17 @@ def behaviour_statistics(actor, critic, rollout: Batch, buf: dict, critic_obs, a
             for b in (nrm.mean, nrm.var):
                 torch.distributed.all_reduce(b)
                 b /= world_size
-    for chunk in torch.arange(T * N, device=flat.data.device).chunk(args.num_minibatches):
-        mu = actor(flat["obs"][chunk])
+    size = -(-T * N // args.num_minibatches)
+    for rows in (slice(lo, lo + size) for lo in range(0, T * N, size)):
+        obs, cobs = flat["obs"][rows], flat["critic_obs"][rows]
+        obs.copy_(actor.normalizer(obs))
+        cobs.copy_(critic.normalizer(cobs))
+        mu = actor.from_normalized(obs)
         sigma = actor.log_std.exp().expand_as(mu)
-        flat["mu"][chunk], flat["sigma"][chunk] = mu, sigma
+        flat["mu"][rows], flat["sigma"][rows] = mu, sigma
         dist = torch.distributions.Normal(mu, sigma, validate_args=False)
-        flat["logprobs"][chunk] = dist.log_prob(flat["actions"][chunk]).sum(-1)
-        flat["values"][chunk] = critic(flat["critic_obs"][chunk])
+        flat["logprobs"][rows] = dist.log_prob(flat["actions"][rows]).sum(-1)
+        flat["values"][rows] = critic.from_normalized(cobs)
     last_value = critic(critic_obs)
     adv, ret = compute_gae(buf["rewards"], buf["values"], buf["dones"], last_value, args.gamma, args.gae_lambda)
     flat["returns"].copy_(ret.flatten())
@@ -2543,9 +2672,10 @@ class RunLog:
     """A run's scalars and videos (main rank): tensorboard events in the run directory, as always (after a resume,
     what a killed run logged past its checkpoint is hidden: purge_step), and with --track a W&B run: the same scalars
     under the same names at the same steps (PPO iterations), config = every flag, name = the run directory's (a
-    teacher-student stage: group/stage). The W&B id and the last step logged to it are kept in <run dir>/wandb.json,
-    so a resumed run continues the same W&B run and logs no step twice (steps a killed run logged there past its
-    checkpoint keep their first values). A W&B failure (no network, a bad key) is one warning: the training and
+    teacher-student stage: group/stage); W&B's files in <run dir>/wandb, or $WANDB_DIR/wandb where it is set. The W&B
+    id and the last step logged to it are kept in <run dir>/wandb.json (either way), so a resumed run continues the
+    same W&B run and logs no step twice (steps a killed run logged there past its checkpoint keep their first
+    values). A W&B failure (no network, a bad key) is one warning: the training and
     tensorboard go on without it."""
 
     def __init__(self, run_dir: Path, args, start_iter: int, group: Optional[str] = None):
@@ -2561,16 +2691,19 @@ class RunLog:
         self.state = json.loads(self.state_path.read_text()) if self.state_path.exists() else \
             {"id": secrets.token_hex(4), "step": 0}  # a new run: a new id (not from the seeded RNGs)
         self.logged_before = self.state["step"]  # this process logs only later steps
+        own_dir = not os.environ.get("WANDB_DIR")  # W&B's convention: where it is set, its files go to $WANDB_DIR/wandb
         try:
             self.wandb = wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, group=group,
                                     name=run_dir.name if group is None else f"{group}/{run_dir.name}",
                                     id=self.state["id"], resume="allow", config=dataclasses.asdict(args),
-                                    dir=str(run_dir))
+                                    dir=str(run_dir) if own_dir else None)
         except Exception as e:  # noqa: BLE001 - no network, no or a bad API key, a bad entity, ...
             return self._fail(e)
         write_atomic(self.state_path, json.dumps(self.state))
         offline = self.wandb.settings.mode == "offline"
-        mode = f" (offline: `wandb sync {run_dir / 'wandb'}/offline-run-*` uploads it)" if offline else ""
+        files = f"{run_dir / 'wandb'}/offline-run-*" if own_dir else \
+            f"{self.wandb.settings.wandb_dir}/offline-run-*-{self.state['id']}"  # other runs' beside it there
+        mode = f" (offline: `wandb sync {files}` uploads it)" if offline else ""
         print(f"W&B run {self.state['id']}{mode}", flush=True)
 
     def _fail(self, e: Exception):
@@ -2617,15 +2750,17 @@ class RunLog:
 
 
 def _offscreen_gl() -> None:
-    """mujoco picks its GL backend when first imported; if that happened without MUJOCO_GL (GLFW) on a machine
-    with no display, switch to EGL (GPU) or OSMesa (CPU) before the first context is made."""
+    """mujoco picks its GL backend when first imported; if that happened before choose_gl() (another module imported
+    mujoco first: GLFW) on a machine with no display, switch to the offscreen backend before the first context."""
     try:
         from mujoco.rendering.classic import gl_context as glc
     except ImportError:
         return
-    if "DISPLAY" not in os.environ and getattr(glc, "GLContext", None) is not None and glc.GLContext.__module__.startswith("mujoco.glfw"):
+    glfw_ok = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") or not sys.platform.startswith("linux")
+    if not glfw_ok and getattr(glc, "GLContext", None) is not None and glc.GLContext.__module__.startswith("mujoco.glfw"):
         import importlib
-        backend = "egl" if os.path.exists("/dev/nvidia0") else "osmesa"
+        gl = os.environ.get("MUJOCO_GL", "").lower()
+        backend = gl if gl in ("egl", "osmesa") else offscreen_backend()
         os.environ.setdefault("PYOPENGL_PLATFORM", backend)
         glc.GLContext = importlib.import_module(f"mujoco.{backend}").GLContext
 
@@ -2713,10 +2848,8 @@ class VideoRecorder:
             fn()
         except Exception as e:  # noqa: BLE001 - no OpenGL, no ffmpeg, a full disk: the training goes on
             self.on = False
-            gl = os.environ.get("MUJOCO_GL", "")
             print(f"warning: --capture-video failed at {when} ({type(e).__name__}: {str(e).strip()[:200]}); no more "
-                  f"videos in this run (MUJOCO_GL={gl}: EGL needs a GPU driver, OSMesa the libosmesa6 package)",
-                  flush=True)
+                  f"videos in this run ({gl_help()})", flush=True)
 
 
 # ======================================================================================================
@@ -2861,8 +2994,8 @@ def resume_command(args, resume_dir: Path, world_size: int) -> str:
         v = getattr(args, k)
         if v != getattr(Args, k):
             words += [f"--{k.replace('_', '-')}"] + ([] if isinstance(v, bool) else [str(v)])
-    if args.cuda_graphs:
-        words.append("--cuda-graphs")
+    if not args.cuda_graphs:
+        words.append("--no-cuda-graphs")
     return " ".join(shlex.quote(w) for w in words)
 
 
@@ -3255,7 +3388,7 @@ def train_stage(args: Args, stage: str, run_dir: Path, rank: int, world_size: in
         env.sampler.write_csv(run_dir / "clip_stats.csv")
 
     # ---- rollout policy (a CUDA graph each on GPU) and storage (all on the device) ----
-    sample_action, bootstrap = rollout_policy(actor, critic, args, device)
+    sample_action, bootstrap = rollout_policy(actor, critic, args, device.type == "cuda" and args.cuda_graphs)
     T, N = args.num_steps, env.N  # N: this rank's envs
     # TEACHER-STUDENT: obs holds the input the policy acts on (the teacher's privileged one is wider); the student's
     # batch also holds the teacher's distribution at its states (teacher_targets)

@@ -61,6 +61,14 @@ def backticked(cell: str) -> list:
     return cell.split("`")[1::2]
 
 
+def skip_without_gl():
+    """Skips the calling test, saying why and what would help (the scripts' gl_help), only where no offscreen GL
+    backend can make a context here: neither EGL (a GPU's driver, or Mesa on the CPU) nor OSMesa."""
+    import yahmp_eval
+    if all(yahmp_eval.gl_probe(b) for b in ("egl", "osmesa")):
+        pytest.skip(f"needs offscreen OpenGL: {yahmp_eval.gl_help()}")
+
+
 def spawned_children(pid: int) -> list:
     """The multiprocessing spawn workers among the children of process `pid` (from /proc)."""
     kids = []

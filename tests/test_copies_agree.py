@@ -1,6 +1,7 @@
 """The four scripts copy shared code on purpose (CleanRL style); this proves the copies agree: the network code that
 reads a checkpoint is the same source everywhere, and the robot constants (joint order, default pose, tracked and
-evaluation bodies, motor table) are the same values; the two trainers' resume rule is the same source."""
+evaluation bodies, motor table) are the same values; the two trainers' resume rule is the same source; the scripts
+that render choose their GL backend in the same words."""
 import inspect
 
 import numpy as np
@@ -33,6 +34,21 @@ def test_robot_constants_agree(mod):
 @pytest.mark.parametrize("name", ["typed_fields", "resume_flags", "check_mode_flags", "check_writable", "StopSignals"])
 def test_the_trainers_resume_rule_is_the_same_source(name):
     assert inspect.getsource(getattr(yahmp_teacher_student, name)) == inspect.getsource(getattr(yahmp_ppo, name))
+
+
+RENDERERS = [yahmp_eval, yahmp_motions, yahmp_teacher_student]  # the scripts that render offscreen, as yahmp_ppo.py
+
+
+@pytest.mark.parametrize("mod", RENDERERS, ids=lambda m: m.__name__)
+@pytest.mark.parametrize("name", ["_gl_context", "gl_probe", "offscreen_backend", "choose_gl", "gl_help",
+                                  "_offscreen_gl"])
+def test_the_gl_choice_is_the_same_source(mod, name):
+    """Every script that renders chooses its offscreen GL backend (MUJOCO_GL) in the same words, and does so before
+    it imports mujoco (which reads MUJOCO_GL then)."""
+    assert inspect.getsource(getattr(mod, name)) == inspect.getsource(getattr(yahmp_ppo, name))
+    source = inspect.getsource(mod)
+    assert "\nchoose_gl()\nimport mujoco  # noqa: E402\n" in source
+    assert source.index("\nchoose_gl()\n") < source.index("\nimport mujoco")
 
 
 @pytest.mark.parametrize("name", ["spawn_pool", "_raise_stop"])

@@ -106,7 +106,7 @@ def _ros_env(domain: int) -> dict:
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                PYTHONUNBUFFERED="1")
     env.pop("FASTDDS_DEFAULT_PROFILES_FILE", None)
-    # no offscreen-GL settings: yahmp_eval.py sets MUJOCO_GL=osmesa at import (for videos), so any test module that
+    # no offscreen-GL settings: yahmp_eval.py sets MUJOCO_GL at import (choose_gl, for videos), so any test module that
     # imports it leaves it in os.environ; inherited by the two ROS processes it made /lowstate pause > 100 ms and the
     # watchdog stop them (measured: this file fails 4/5 with MUJOCO_GL=osmesa, passes without)
     env.pop("MUJOCO_GL", None)

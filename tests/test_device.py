@@ -53,15 +53,17 @@ GPU = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU (CUD
 
 
 @GPU
-def test_cuda_graphs_replay_the_eager_code():
-    """With --cuda-graphs on a GPU the step's torch parts run as CUDA graphs from the third step on: with no domain
-    randomization their outputs over 20 steps equal the eager step's bit for bit; the PPO update's replayed mini-batch
-    steps give the eager update's parameters (check_cuda_graphs, what --benchmark-compare runs first)."""
-    r = yahmp_ppo.check_cuda_graphs(yahmp_ppo.Args(num_envs=64, device="cuda", motions="assets/motions"))
-    assert r["env_step_graphs_captured"] and r["ppo_update_graph_replayed"], r
+@pytest.mark.parametrize("envs", [64, 1024])
+def test_cuda_graphs_replay_the_eager_code(envs):
+    """With --cuda-graphs (the default on CUDA) the step's torch parts, the rollout policy and the PPO update's
+    mini-batch step run as CUDA graphs: from one saved state, each graphed output is within the spread of two eager
+    runs from that state (check_cuda_graphs, what --benchmark-compare runs first; the GPU physics is not deterministic
+    from run to run, so bit-for-bit equality is no premise). tests/test_ppo.py shows on the CPU that the same check
+    fails a capture that replays stale inputs."""
+    r = yahmp_ppo.check_cuda_graphs(yahmp_ppo.Args(num_envs=envs, device="cuda", motions="assets/motions"))
     print(r)
-    assert r["env_step_equal_bit_for_bit"], r
-    assert r["ppo_update_max_abs_param_diff"] <= 1e-4 * max(r["ppo_update_max_abs_param"], 1.0), r
+    assert r["env_step_graphs_captured"] and r["policy_graphs_captured"] and r["ppo_update_graph_captured"], r
+    assert r["passed"], r
 
 
 @GPU

@@ -328,13 +328,13 @@ def test_onnx_graph_equals_our_actor(shared_dir):
 
 
 def test_video_frames_and_file(model, tmp_path):
-    """Offscreen rendering (OSMesa on CPU) of 2 frames with the ghost, and the MP4/GIF writer."""
+    """Offscreen rendering (EGL or OSMesa, the script's choice: Mesa's llvmpipe on a CPU) of 2 frames with the ghost,
+    and the MP4/GIF writer."""
+    from conftest import skip_without_gl
+    skip_without_gl()
     clip = make_clip(model, T=4)
     rec = E.replay_reference(model, clip)
-    try:
-        frames = E.render_frames(model, rec["qpos"], rec["qpos"], 64, 48, stride=2)
-    except Exception as e:  # noqa: BLE001
-        pytest.skip(f"no offscreen OpenGL here ({e})")
+    frames = E.render_frames(model, rec["qpos"], rec["qpos"], 64, 48, stride=2)
     assert len(frames) == 2 and frames[0].shape == (48, 64, 3) and frames[0].std() > 0
     p = E.write_video(model, tmp_path, {"clip": "c", "trace": E._trace(rec, clip)}, "p", 25, "64x48")
     assert p.exists() and p.stat().st_size > 0 and p.suffix in (".mp4", ".gif")

@@ -421,6 +421,8 @@ def test_an_empty_path_is_an_error(argv, tmp_path, capsys, monkeypatch):
 
 def test_render_small_video(shared_dir, tmp_path):
     """In a fresh process (the GL backend is chosen when mujoco is first imported, and other tests import it)."""
+    from conftest import skip_without_gl
+    skip_without_gl()
     src = shared_dir / "motions/synth_srb_ik_jump.npz"
     code = (f"import sys; sys.path.insert(0, {str(Path(ym.__file__).parent)!r}); import yahmp_motions as ym\n"
             f"for s in ('.gif', '.mp4'):\n"
@@ -428,11 +430,24 @@ def test_render_small_video(shared_dir, tmp_path):
             f" seconds=0.2, shadows=False)")  # fmt: skip
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
-    if r.returncode != 0 and "needs MUJOCO_GL" in r.stderr:
-        pytest.skip("no offscreen GL backend (libEGL / libOSMesa) on this machine")
     assert r.returncode == 0, r.stderr[-2000:]
     for s in (".gif", ".mp4"):
         assert (tmp_path / f"clip{s}").stat().st_size > 1000
+
+
+def test_render_without_gl_says_what_would_help(tmp_path, monkeypatch, capsys):
+    """Where no GL context can be made (simulated), `render` ends in one line that names what each backend said and
+    the packages that would help; nothing is written."""
+    def no_gl(*a, **k):
+        raise RuntimeError("no OpenGL context (simulated)")
+    monkeypatch.setattr(ym.mujoco, "Renderer", no_gl)
+    monkeypatch.setattr(ym, "gl_probe", lambda b: f"no {b} (simulated)")
+    clip = Path(ym.__file__).parent / "assets" / "motions" / "squat_slow.npz"
+    assert ym.main(["render", str(clip), "--out", str(tmp_path / "v.mp4"), "--seconds", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "offscreen rendering failed (RuntimeError: no OpenGL context (simulated))" in err
+    assert "(EGL: no egl (simulated); OSMesa: no osmesa (simulated)): install libegl1 and libegl-mesa0" in err
+    assert "or libosmesa6" in err and not list(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])

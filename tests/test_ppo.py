@@ -1,7 +1,9 @@
 """Tests of yahmp_ppo.py (CPU, Warp device "cpu", a few worlds). One environment per module pays the Warp
 compile once (~25 s the first time, cached in ~/.cache/warp afterwards)."""
+import collections
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -9,6 +11,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+import torch.nn as nn
 
 import test_formats
 import yahmp_ppo as Y
@@ -545,6 +548,81 @@ def _fixed_batch(n=256, history=4, seed=0, cleanrl_init=False):
     return actor, critic, fields
 
 
+@pytest.mark.parametrize("kind,length", [("history", 4), ("history", 5), ("history", 10), ("history", 20),
+                                         ("future", 1), ("future", 3), ("future", 6), ("future", 12)])
+def test_encoders_equal_nn_conv1d(kind, length):
+    """The encoders' Conv1d run as a strided window view and one matrix product (temporal_conv_net) give
+    nn.Sequential's own forward on the channel-major input (the form before the rewrite), its gradients for every
+    parameter, and the same state_dict keys and shapes (checkpoints and the released ONNX's shapes)."""
+    torch.manual_seed(0)
+    enc = Y.HistoryEncoder(157, length) if kind == "history" else Y.FutureEncoder(64, length)
+    for p in enc.parameters():
+        nn.init.normal_(p, std=0.3)
+    width = enc.block_dim if kind == "history" else enc.command_dim
+    x = torch.randn(64, length * width, dtype=torch.float64)
+    enc = enc.double()
+    ours = enc(x)
+    reference = enc.net(x.view(-1, length, width).transpose(1, 2))  # nn.Conv1d, nn.Flatten, nn.Linear as built
+    torch.testing.assert_close(ours, reference, rtol=1e-12, atol=1e-12)
+    g_ours = torch.autograd.grad(ours.square().sum(), list(enc.parameters()))
+    g_ref = torch.autograd.grad(reference.square().sum(), list(enc.parameters()))
+    for a, b in zip(g_ours, g_ref):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+    # float32, as trained: within float rounding
+    enc32, x32 = enc.float(), x.float()
+    ref32 = enc32.net(x32.view(-1, length, width).transpose(1, 2))
+    torch.testing.assert_close(enc32(x32), ref32, rtol=1e-4, atol=1e-5 * float(ref32.abs().max()))
+    assert [k for k in enc.state_dict()] == [f"net.{i}.{w}" for i in (0, 2, 5) for w in ("weight", "bias")]
+
+
+class ReplayedFn:
+    """A CPU stand-in for a CUDA graph (yahmp_ppo.capture_graph): replay() runs fn again on the captured input tensors
+    and writes its outputs into the tensors the capture returned, as a graph rewrites its own. stale=True is a broken
+    capture: the inputs as they were at capture time (a graph that replays stale inputs)."""
+
+    def __init__(self, fn, inputs, stale: bool):
+        self.fn, self.inputs = fn, [x.clone() for x in inputs] if stale else list(inputs)
+        self.out = fn(*self.inputs)
+
+    @staticmethod
+    def tensors(out):
+        return [] if out is None else [out] if isinstance(out, torch.Tensor) else list(out)
+
+    def replay(self):
+        for static, new in zip(self.tensors(self.out), self.tensors(self.fn(*self.inputs))):
+            static.copy_(new)
+
+
+def replayed_capture(stale: bool):
+    def capture(fn, *inputs):
+        graph = ReplayedFn(fn, inputs, stale)
+        return graph, graph.out
+    return capture
+
+
+@pytest.mark.parametrize("stale", [False, True], ids=["faithful", "stale_inputs"])
+def test_graph_check_passes_a_faithful_capture_and_fails_a_stale_one(clip_dir, monkeypatch, stale):
+    """check_cuda_graphs' procedure (graphs_against_eager: one env step, the rollout policy, one PPO mini-batch step,
+    each from one saved state, graphed vs eager with the eager runs' spread as the tolerance) on the CPU, every capture
+    replaced by ReplayedFn: a faithful replay passes every part; a capture that replays stale inputs fails every part."""
+    monkeypatch.setattr(Y, "capture_graph", replayed_capture(stale))
+    args = Y.Args(num_envs=4, num_steps=4, num_minibatches=2, device="cpu", motions=str(clip_dir), domain_rand=False)
+    torch.manual_seed(0)
+    env = Y.TrackingEnv(args)
+    env.graphs = True  # as on CUDA with --cuda-graphs
+    actor = Y.layer_init(Y.Actor(env.block_dim, args.history), head_gain=0.01)
+    critic = Y.layer_init(Y.Critic(env.block_dim, args.history), head_gain=1.0)
+    learner = Y.PPOUpdate(actor, critic, args, torch.device("cpu"))
+    learner.use_graph = True
+    r = Y.graphs_against_eager(env, actor, critic, learner, args)
+    assert r["env_step_graphs_captured"] and r["policy_graphs_captured"] and r["ppo_update_graph_captured"], r
+    parts = ["env_step", "rollout_policy", "ppo_update_step"]
+    if stale:
+        assert not r["passed"] and not any(r[p]["passed"] for p in parts), r
+    else:
+        assert r["passed"] and all(r[p]["max_abs_diff"] == 0 for p in parts), r
+
+
 def test_ppo_update_lowers_loss_on_fixed_batch():
     actor, critic, fields = _fixed_batch()
     batch = Y.Batch.stack(fields)
@@ -831,9 +909,14 @@ def test_learning_smoke_standing_clip(tmp_path):
            "128", "--iterations", str(SMOKE_ITERATIONS), "--init-std", "0.5", "--desired-kl", "0.02",
            "--update-epochs", "2", "--num-minibatches", "2", "--seed", "2", "--device", "cpu", "--save-every",
            "10000", "--log-every", "50", "--run-dir", str(run)]
-    # 3 h: on 2026-12-22 the 2-core AMD EPYC machine ran this at 465 env steps/s (half its usual 850-1,000), and
-    # the 600 iterations passed the former 3,600 s limit at iteration ~545; the learning, not the speed, is tested
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=3 * 3600)
+    # 45 min: 1.5x the slowest run at the machine's usual speed (1,000-1,800 s), so that this test alone cannot take
+    # CI's 75-minute budget (.ci/run, docs/tests.md "What CI costs"); on a machine at half speed (465 env steps/s on
+    # 2026-12-22) it runs out of time and says so, rather than the whole CI run
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=2700)
+    except subprocess.TimeoutExpired as e:
+        tail = (e.stdout or b"")[-1500:].decode(errors="replace") if isinstance(e.stdout, bytes) else (e.stdout or "")[-1500:]
+        pytest.fail(f"the {SMOKE_ITERATIONS}-iteration run took over 2,700 s (a machine far slower than usual?):\n{tail}")
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     ck = Y.read_checkpoint(str(run / "checkpoint.pt"))
     assert ck["iteration"] == SMOKE_ITERATIONS
@@ -857,18 +940,51 @@ def test_benchmark_sweep_runs_on_cpu(clip_dir, capsys, tmp_path):
                          update_epochs=1, device="cpu", run_dir=str(out)))
     text = capsys.readouterr().out
     for key in ["end-to-end env steps/s", "physics-only env steps/s", "physics", "observation", "obs_reward_reset",
-                "sampling", "policy", "ppo_update", "flags: ref_vel=True history=10", "CUDA graphs check at 2 envs",
-                "torch.profiler, one iteration"]:
+                "sampling", "policy", "ppo_update", "flags: ref_vel=True history=10", "torch.profiler, one iteration"]:
         assert key in text
     data = json.loads((out / "benchmark.json").read_text())
     assert [r["envs"] for r in data["rows"]] == [2, 4] == [r["envs"] for r in rows]
     for r in data["rows"]:
         assert r["e2e_sps"] > 0 and r["physics_sps"] > 0 and set(r["split_ms"]) == set(Y.Benchmark.SPLIT)
-        assert r["graph_check"]["env_step_equal_bit_for_bit"]  # on the CPU both runs are eager: equal
+        assert "graph_check" not in r  # no CUDA graphs on the CPU: check_cuda_graphs runs on CUDA only
     assert (out / "benchmark.md").read_text().count("\n| ") == 3  # header + 2 rows
     assert (out / "profile_2_eager.txt").exists() and (out / "profile_4_eager.txt").exists()
     with pytest.raises(SystemExit, match="exists; pass --overwrite"):
         Y.main(Y.Args(benchmark=True, run_dir=str(out), device="cpu", motions=str(clip_dir)))
+
+
+def calls_of(args) -> collections.Counter:
+    """How often each function of yahmp_ppo.py is called by main(args)."""
+    calls = collections.Counter()
+
+    def count(frame, event, _):
+        if event == "call" and frame.f_code.co_filename == Y.__file__:
+            calls[frame.f_code.co_qualname] += 1
+    sys.setprofile(count)
+    try:
+        Y.main(args)
+    finally:
+        sys.setprofile(None)
+    return calls
+
+
+def test_benchmark_times_the_training_iteration(clip_dir, tmp_path):
+    """--benchmark's end-to-end figure is the training loop's own iterations: per iteration (the calls of a longer run
+    less those of a shorter one) a benchmark calls every function of yahmp_ppo.py as often as training does, except
+    training's logging (console line, TensorBoard/W&B scalars, read after the iteration's time is taken) and the
+    benchmark's phase bookkeeping and synchronized split (Timer's sync)."""
+    base = dict(motions=str(clip_dir), num_envs=2, num_steps=2, num_minibatches=1, update_epochs=1, device="cpu")
+    train = calls_of(Y.Args(iterations=3, run_dir=str(tmp_path / "t3"), **base)) - \
+        calls_of(Y.Args(iterations=2, run_dir=str(tmp_path / "t2"), **base))
+    bench = calls_of(Y.Args(benchmark=True, benchmark_iterations=2, run_dir=str(tmp_path / "b2"), **base)) - \
+        calls_of(Y.Args(benchmark=True, benchmark_iterations=1, run_dir=str(tmp_path / "b1"), **base))
+    bench = collections.Counter({k: v / 2 for k, v in bench.items()})  # 2 more iterations: one timed, one split
+    assert train["TrackingEnv.step"] == 2 and train["PPOUpdate.minibatch_step"] == 1, train
+    differ = {k for k in set(train) | set(bench) if train[k] != bench[k]}
+    logging = {"console_line", "RunLog.scalars", "RunLog._to_wandb", "TrackingEnv.read_stats", "AdaptiveSampler.entropy"}
+    bookkeeping = {"Benchmark.begin_iteration", "Timer.__init__.<locals>.<lambda>"}
+    assert differ <= logging | bookkeeping, {k: (train[k], bench[k]) for k in differ - logging - bookkeeping}
+    assert all(bench[k] == 0 for k in logging) and all(train[k] == 0 for k in bookkeeping - {"Timer.__init__.<locals>.<lambda>"})
 
 
 def test_released_policy_tracks_in_the_training_env(shared_dir, repo_root):

@@ -172,13 +172,10 @@ def test_every_readme_command_is_covered():
 
 
 def _gl_env() -> dict:
-    """MUJOCO_GL for the video command: OSMesa where it exists (the eval's CPU default), else EGL (Mesa)."""
-    import ctypes.util
-    if ctypes.util.find_library("OSMesa"):
-        return {}
-    if ctypes.util.find_library("EGL"):
-        return {"MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
-    return {"no_gl": "1"}
+    """For the video command: nothing (the script chooses MUJOCO_GL, EGL or OSMesa) where either can make a context
+    here, else no_gl (the command runs without --video, and says so)."""
+    import yahmp_eval
+    return {"no_gl": "1"} if all(yahmp_eval.gl_probe(b) for b in ("egl", "osmesa")) else {}
 
 
 def _sources(work: Path):
@@ -286,7 +283,7 @@ def test_readme_commands_run(tmp_path):
         return order[x[2]] + 0.5 * later
 
     runs = sorted([x for x in cmds if x[1] == "run"], key=rank)
-    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "WANDB_DIR")}
     env["PYTHONWARNINGS"] = "ignore"
     env["WANDB_MODE"] = "offline"  # --track writes its W&B run into the run directory (no network, no account)
     for i, (cmd, _, script) in enumerate(runs):

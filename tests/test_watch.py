@@ -3,7 +3,8 @@
 continues the same W&B run id and logs no step twice; the videos (world 0 with the reference ghost) have the
 expected frame count and are not blank; a missing wandb is a one-line error; W&B and rendering failures (simulated:
 no test sends anything over the network) are one warning each and the training goes on; the new flags are
-validated. About 3 min on the 2-core machine (most of it software OpenGL: OSMesa draws the robot and its ghost,
+validated; WANDB_DIR is respected; the offscreen GL backend each script chooses renders here. About 3 min on the
+2-core machine (most of it software OpenGL: Mesa's llvmpipe, through EGL or OSMesa, draws the robot and its ghost,
 ~800,000 triangles, in 0.3 to 1 s a frame there)."""
 import glob
 import json
@@ -19,6 +20,7 @@ import pytest
 import yahmp_eval as E
 import yahmp_ppo as P
 import yahmp_teacher_student as TS
+from conftest import skip_without_gl
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = {"yahmp_ppo.py": P, "yahmp_teacher_student.py": TS}
@@ -43,6 +45,7 @@ def wandb_env(monkeypatch, tmp_path, mode: str):
     monkeypatch.setenv("WANDB_SILENT", "true")
     monkeypatch.setenv("WANDB_ERROR_REPORTING", "false")
     monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.delenv("WANDB_DIR", raising=False)  # W&B's files in the run directory (test_wandb_dir sets it)
     monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.netrc key
     for var in ("WANDB_CONFIG_DIR", "WANDB_CACHE_DIR", "WANDB_DATA_DIR"):
         monkeypatch.setenv(var, str(tmp_path / "wandb-home"))
@@ -131,6 +134,7 @@ def test_track_offline_and_resume_ppo(tmp_path, wandb_offline, capsys):
     """yahmp_ppo.py --track --capture-video offline: the W&B run file holds every tensorboard scalar at the same
     steps, the config (every flag) and the video; --resume continues the same run id and logs only new steps;
     videos at --video-every and at the last iteration, with the expected frame counts, not blank."""
+    skip_without_gl()
     run = tmp_path / "run"
     P.main(tiny(P, run, track=True, capture_video=True, video_every=2, iterations=2))
     state = json.loads((run / "wandb.json").read_text())
@@ -162,6 +166,26 @@ def test_track_offline_and_resume_ppo(tmp_path, wandb_offline, capsys):
         assert video[0].std() > 10  # not blank: floor, robot, ghost
         moved = (np.abs(video[0].astype(int) - video[-1].astype(int)).max(-1) > 16).sum()
         assert moved > 100, moved  # pixels differ between frames: the robot (or its ghost) moves
+
+
+def test_wandb_dir(tmp_path, wandb_offline, monkeypatch, capsys):
+    """WANDB_DIR set (W&B's convention): the W&B files go to $WANDB_DIR/wandb, none into the run directory; the run
+    id stays in <run dir>/wandb.json, so --resume continues the same W&B run there and logs only the new step."""
+    where = tmp_path / "wandb-dir"
+    monkeypatch.setenv("WANDB_DIR", str(where))
+    run = tmp_path / "run"
+    P.main(tiny(P, run, track=True, iterations=1))
+    state = json.loads((run / "wandb.json").read_text())
+    (first,) = wandb_run(where)
+    assert first["id"] == state["id"] and sorted(first["history"]) == [1] and not (run / "wandb").exists()
+    out = capsys.readouterr().out
+    assert "warning" not in out and f"(offline: `wandb sync {where / 'wandb'}/offline-run-*-{state['id']}`" in out
+
+    P.main(tiny(P, None, resume=str(run), iterations=2, track=True))
+    first_again, second = wandb_run(where)
+    assert first_again == first and second["id"] == state["id"] and sorted(second["history"]) == [2]
+    assert json.loads((run / "wandb.json").read_text()) == {"id": state["id"], "step": 2}
+    assert not (run / "wandb").exists()
 
 
 def test_track_offline_teacher_student(tmp_path, wandb_offline):
@@ -262,10 +286,58 @@ def test_rendering_code_is_yahmp_eval_s():
         assert inspect.getsource(getattr(P, name)) == inspect.getsource(getattr(E, name)), name
 
 
+@pytest.mark.parametrize("env, works, chosen", [
+    ({"MUJOCO_GL": "osmesa"}, {"egl"}, "osmesa"),  # the user's, as set
+    ({"DISPLAY": ":0"}, {"egl", "osmesa"}, None),  # a display: mujoco's own (GLFW)
+    ({}, {"egl", "osmesa"}, "egl"),  # a GPU, or Mesa's EGL on the CPU
+    ({}, {"osmesa"}, "osmesa"),
+    ({}, set(), "osmesa"),  # nothing renders: rendering fails later, with gl_help's words
+    ({"PYOPENGL_PLATFORM": "osmesa"}, {"egl", "osmesa"}, "osmesa"),  # mujoco.egl would refuse it
+])
+def test_gl_choice(monkeypatch, env, works, chosen):
+    """choose_gl (every rendering script's, before mujoco is imported): the user's MUJOCO_GL; with a display none;
+    else EGL where it makes a context, else OSMesa."""
+    for var in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY", "PYOPENGL_PLATFORM"):
+        monkeypatch.delenv(var, raising=False)
+    for var, value in env.items():
+        monkeypatch.setenv(var, value)
+    monkeypatch.setattr(P, "gl_probe", lambda b: "" if b in works else f"no {b} (simulated)")
+    P.choose_gl()
+    assert os.environ.get("MUJOCO_GL") == chosen
+
+
+def test_gl_help_names_what_was_tried_and_what_helps(monkeypatch):
+    why = {"egl": "no EGL device", "osmesa": "no libOSMesa.so.8"}
+    monkeypatch.setattr(P, "gl_probe", lambda b: why[b])
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert P.gl_help() == ("MUJOCO_GL=osmesa; no offscreen OpenGL here (EGL: no EGL device; OSMesa: no "
+                           "libOSMesa.so.8): install libegl1 and libegl-mesa0 (EGL: a GPU's driver, or Mesa on the "
+                           "CPU) or libosmesa6 (OSMesa)")
+    why["egl"] = ""
+    assert P.gl_help() == "MUJOCO_GL=osmesa, but egl makes a context here: try MUJOCO_GL=egl"
+
+
+def test_a_fresh_process_chooses_a_backend_that_renders(tmp_path):
+    """With MUJOCO_GL unset and no display, a script's own choice (made when it is imported) renders the G1 here,
+    wherever EGL (a GPU, or Mesa on the CPU) or OSMesa can make a context."""
+    skip_without_gl()
+    code = ("import os, yahmp_motions as ym, mujoco\n"
+            "m = ym.g1_model(); d = mujoco.MjData(m); mujoco.mj_forward(m, d)\n"
+            "with mujoco.Renderer(m, 48, 64) as r:\n"
+            "    r.update_scene(d); print(os.environ['MUJOCO_GL'], r.render().std())")
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY",
+                                                            "WAYLAND_DISPLAY")}
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    gl, std = r.stdout.split()
+    assert not E.gl_probe(gl) and float(std) > 1, r.stdout  # the backend it chose makes a context; a picture
+
+
 def test_recorder_copies_world_0_of_the_rollout(tmp_path, monkeypatch):
     """The ring holds world 0's qpos and (clip, frame) after each env step; a video takes the last VIDEO_S seconds,
     oldest first, with the reference qpos of those frames (the motion library's pelvis pose and joints)."""
     import torch
+    skip_without_gl()  # the recorder renders one small frame at start-up
     monkeypatch.setattr(P, "VIDEO_S", 3 * P.CONTROL_DT)  # a ring of 3 steps
     env = P.TrackingEnv(P.Args(sim="mujoco", device="cpu", num_envs=4))
     rec = P.VideoRecorder(env, tmp_path, every=1, last=5)
@@ -297,6 +369,7 @@ def test_recorder_copies_world_0_of_the_rollout(tmp_path, monkeypatch):
 def test_capture_video_on_warp(tmp_path):
     """--capture-video on the MuJoCo Warp backend (its CPU device here; the same torch views of Warp arrays on CUDA):
     videos at every iteration, 4 and 8 frames, the robot moving."""
+    skip_without_gl()
     run = tmp_path / "run"
     P.main(tiny(P, run, sim="warp", num_envs=2, num_minibatches=1, capture_video=True, video_every=1))
     for n, frames in ((1, 4), (2, 8)):
