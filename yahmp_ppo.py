@@ -212,7 +212,8 @@ class Args:
     """--benchmark on CUDA: each size with and without CUDA graphs, after check_cuda_graphs at that size (each graph
     against the eager code, from one saved state)"""
     benchmark_profile: bool = False
-    """--benchmark: one more iteration under torch.profiler; its table on the console and in profile_<envs>.txt"""
+    """--benchmark: after every configuration is timed, one iteration of each under torch.profiler (a run of its own:
+    the profiler slows what follows it); its table on the console and in profile_<envs>.txt"""
     domain_rand: bool = True
     """domain randomization (friction, torso COM, observation noise, pushes); --no-domain-rand for debugging"""
     max_episode_s: float = 10.0
@@ -2021,7 +2022,7 @@ class PPOUpdate:
     finite leaves the parameters and Adam's state as they were (fused Adam's found_inf: the step is skipped) and is
     counted. Statistics are summed on the device and read once per update. On CUDA (one process, --cuda-graphs)
     each mini-batch step (gather, loss, KL rule, backward, gradient clip, Adam) is captured once, after the first
-    update has run eagerly (optimizer state, cuDNN autotuning), and replayed as one CUDA graph."""
+    update has run eagerly (optimizer state, cuBLAS state), and replayed as one CUDA graph."""
 
     STATS = ["loss/policy", "loss/value", "loss/entropy", "loss/kl", "loss/clipfrac", "charts/lr_mean"]
 
@@ -3006,11 +3007,9 @@ def setup_device(args: Args) -> tuple[torch.device, int, int]:
     device = resolve_device(args.device)
     args.device = str(device)  # every later use (env, Warp, checkpoints) sees the indexed name
     args.sim = physics_backend(args)  # filled at run time: config.json and the checkpoint name the backend used
-    # GPU learning speed (README Performance): TF32 matmuls and convolutions (10-bit mantissa products, float32
-    # accumulation) for the PPO update's GEMMs; cuDNN autotuning, since the history encoder's Conv1d sees the same
-    # few batch shapes all run long (rollout, mini-batch). Physics is unaffected.
+    # GPU learning speed (README Performance): TF32 matmuls (10-bit mantissa products, float32 accumulation) for the
+    # networks' GEMMs, the encoders' among them (conv1d_time_major: no cuDNN convolution). Physics is unaffected.
     torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
-    torch.backends.cudnn.benchmark = True
     if device.type == "cpu":  # Warp's CPU device is serial: one torch thread avoids oversubscribing small machines.
         # C MuJoCo (--sim mujoco) steps on its own pool, idle while torch runs: the PPO update gets every core
         # (2 cores: update 4.2 -> 2.4 s per iteration of 256 envs, docs/performance.md "On the CPU")

@@ -2226,7 +2226,7 @@ class PPOUpdate:
     finite leaves the parameters and Adam's state as they were (fused Adam's found_inf: the step is skipped) and is
     counted. Statistics are summed on the device and read once per update. On CUDA (one process, --cuda-graphs)
     each mini-batch step (gather, loss, KL rule, backward, gradient clip, Adam) is captured once, after the first
-    update has run eagerly (optimizer state, cuDNN autotuning), and replayed as one CUDA graph.
+    update has run eagerly (optimizer state, cuBLAS state), and replayed as one CUDA graph.
     Student stage: the batch also holds the frozen teacher's distribution at the same states (teacher_mu,
     teacher_sigma), and the loss adds, on each mini-batch, kl_coef * KL(pi_student || pi_teacher) (--distill kl) or
     action_coef * action_matching(mu_student, mu_teacher) (--distill action); both terms are logged
@@ -3575,11 +3575,9 @@ def main(args: Args, stop: Optional[StopSignals] = None):
         dist.init_process_group("nccl" if args.device.startswith("cuda") else "gloo")
     args.device = str(resolve_device(args.device))  # every later use (env, Warp, checkpoints) sees the indexed name
     args.sim = physics_backend(args)  # filled at run time: config.json and the checkpoint name the backend used
-    # GPU learning speed (README Performance): TF32 matmuls and convolutions (10-bit mantissa products, float32
-    # accumulation) for the PPO update's GEMMs; cuDNN autotuning, since the history encoder's Conv1d sees the same
-    # few batch shapes all run long (rollout, mini-batch). Physics is unaffected.
+    # GPU learning speed (README Performance): TF32 matmuls (10-bit mantissa products, float32 accumulation) for the
+    # networks' GEMMs, the encoders' among them (conv1d_time_major: no cuDNN convolution). Physics is unaffected.
     torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = True
-    torch.backends.cudnn.benchmark = True
     if torch.device(args.device).type == "cpu":  # Warp's CPU device is serial: one torch thread (no oversubscribing);
         # C MuJoCo (--sim mujoco) steps on its own pool, idle while torch runs: the PPO update gets every core
         torch.set_num_threads(torch.get_num_threads() if args.sim == "mujoco" and world_size == 1 else 1)
