@@ -17,7 +17,8 @@ SCRIPTS = [yahmp_eval, yahmp_deploy, yahmp_teacher_student]
 
 
 @pytest.mark.parametrize("mod", SCRIPTS, ids=lambda m: m.__name__)
-@pytest.mark.parametrize("name", ["Normalizer", "HistoryEncoder", "FutureEncoder", "mlp", "Actor"])
+@pytest.mark.parametrize("name", ["Normalizer", "conv1d_time_major", "temporal_conv_net", "HistoryEncoder",
+                                  "FutureEncoder", "mlp", "Actor"])
 def test_network_code_is_the_same_source(mod, name):
     assert inspect.getsource(getattr(mod, name)) == inspect.getsource(getattr(yahmp_ppo, name))
 

@@ -363,7 +363,8 @@ SHARED = ["TrackingEnv", "MujocoWorlds", "MotionLibrary", "AdaptiveSampler", "lo
           "export_onnx", "load_model", "actuation_profile", "obs_layout", "seed_everything", "rng_state",
           "set_rng_state", "ppo_loss", "physics_backend", "FutureEncoder", "future_commands", "parse_hand_force_stages",
           "hand_force_range", "StopSignals", "RunGuard", "resume_command", "resume_target",
-          "check_rank_split", "Batch", "GraphedCall", "rollout_policy", "console_line", "check_range", "resume_flags",
+          "check_rank_split", "Batch", "capture_graph", "GraphedCall", "rollout_policy",
+          "conv1d_time_major", "temporal_conv_net", "console_line", "check_range", "resume_flags",
           "check_writable",
           "import_wandb", "validate_watch", "RunLog", "render_frames", "_offscreen_gl", "VideoRecorder"]
 
